@@ -1,0 +1,105 @@
+"""The library front door: what `inaf-batch run` and `inaf-batch stages` do, callable from Python.
+
+    import inaf_batch
+    result = inaf_batch.run("path/to/kitti", sequence="00", pipeline="icp", out="out/00")
+    print(result.metrics["t_err_pct"], [r.cached for r in result.records])
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from inaf_batch import dag
+from inaf_batch.cache import CacheStore, default_cache_dir
+from inaf_batch.config import load_pipeline, parse_override
+from inaf_batch.errors import InputError
+from inaf_batch.export import export_run
+from inaf_batch.sources.base import FrameSelection, Source
+from inaf_batch.sources.kitti import KittiSource
+
+DEFAULT_PIPELINE = "icp"
+
+
+@dataclass(frozen=True)
+class RunResult:
+    out: Path
+    records: list[dag.StageRecord]
+    manifest: dict[str, Any]
+
+    @property
+    def metrics(self) -> dict[str, Any] | None:
+        path = self.out / "metrics.json"
+        if not path.is_file() or "metrics" not in self.manifest:
+            return None
+        import json
+
+        return json.loads(path.read_text())
+
+
+def open_source(input_path: str | Path, sequence: str | None = None, frames: str | None = None) -> Source:
+    """The source behind a path (a KITTI root or sequence folder for now), with its small files
+    checked so bad input fails before any work."""
+    try:
+        selection = FrameSelection.parse(frames)
+    except ValueError as exc:
+        raise InputError("--frames", str(exc)) from None
+    source = KittiSource(input_path, sequence, selection)
+    source.validate()
+    return source
+
+
+def _overrides(values: Iterable[str] | Mapping[str, Any]) -> list[tuple[str, str, Any]]:
+    if isinstance(values, Mapping):
+        return [(*dotted.split(".", 1), value) for dotted, value in values.items()]  # type: ignore[misc]
+    return [parse_override(text) for text in values]
+
+
+def plan_run(
+    input_path: str | Path,
+    *,
+    sequence: str | None = None,
+    pipeline: str = DEFAULT_PIPELINE,
+    cache_dir: str | Path | None = None,
+    overrides: Iterable[str] | Mapping[str, Any] = (),
+    frames: str | None = None,
+) -> tuple[list[dag.PlannedStage], Source, CacheStore, Any]:
+    source = open_source(input_path, sequence, frames)
+    store = CacheStore(cache_dir if cache_dir is not None else default_cache_dir())
+    resolved = load_pipeline(pipeline)
+    return dag.plan(resolved, source, store, _overrides(overrides)), source, store, resolved
+
+
+def run(
+    input_path: str | Path,
+    *,
+    sequence: str | None = None,
+    pipeline: str = DEFAULT_PIPELINE,
+    out: str | Path = "inaf-out",
+    cache_dir: str | Path | None = None,
+    overrides: Iterable[str] | Mapping[str, Any] = (),
+    frames: str | None = None,
+    only: str | None = None,
+    from_stage: str | None = None,
+    until: str | None = None,
+    force: Iterable[str] = (),
+    progress: dag.ProgressFn = dag.no_progress,
+    on_stage: Any = None,
+) -> RunResult:
+    """Plan, compute what the cache lacks, and write the outputs into `out`."""
+    planned, source, store, resolved = plan_run(
+        input_path, sequence=sequence, pipeline=pipeline, cache_dir=cache_dir, overrides=overrides, frames=frames
+    )
+    selection = dag.Selection(only=only, from_stage=from_stage, until=until, force=tuple(force))
+    records, entries = dag.run(planned, source, store, selection, progress=progress, on_stage=on_stage)
+    context = {
+        "input": str(input_path),
+        "source": source.name,
+        "pipeline": resolved.name,
+        "frames": int(len(source.frame_ids)),
+        "title": f"{source.name} · {resolved.name}",
+    }
+    manifest = export_run(Path(out), records, entries, context)
+    return RunResult(out=Path(out), records=records, manifest=manifest)

@@ -1,0 +1,220 @@
+"""Command line: thin click commands over the library. Exit 0 on success, 2 on bad input or usage
+(one line on stderr naming the file and the problem), 1 on an internal error."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from collections.abc import Callable, Iterable, Iterator
+from functools import wraps
+from pathlib import Path
+from typing import Any
+
+import click
+
+from inaf_batch import __version__
+from inaf_batch.errors import CacheError, InafError, InputError
+
+EXIT_INTERNAL = 1
+EXIT_INPUT = 2
+
+
+def _fail(message: str, code: int) -> None:
+    click.echo(f"inaf-batch: error: {message}", err=True)
+    sys.exit(code)
+
+
+def friendly_errors(command: Callable[..., Any]) -> Callable[..., Any]:
+    """One line and the right exit code instead of a traceback (INAF_DEBUG=1 shows it)."""
+
+    @wraps(command)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return command(*args, **kwargs)
+        except click.exceptions.Exit:
+            raise
+        except (click.ClickException, click.Abort):
+            raise
+        except InputError as exc:
+            _fail(str(exc), EXIT_INPUT)
+        except (CacheError, InafError) as exc:
+            _fail(str(exc), EXIT_INTERNAL)
+        except KeyboardInterrupt:
+            _fail("interrupted; finished stages stay cached", 130)
+        except Exception as exc:  # noqa: BLE001 - the last resort keeps the promise of one line
+            if os.environ.get("INAF_DEBUG"):
+                raise
+            _fail(f"internal error: {type(exc).__name__}: {exc} (INAF_DEBUG=1 shows the traceback)", EXIT_INTERNAL)
+
+    return wrapper
+
+
+def tqdm_progress(items: Iterable[Any], total: int, label: str) -> Iterator[Any]:
+    from tqdm import tqdm
+
+    yield from tqdm(items, total=total, desc=f"{label:<9}", unit="scan", file=sys.stderr, leave=False, dynamic_ncols=True, disable=None)
+
+
+def _print_record(record: Any) -> None:
+    state = "cached  " if record.cached else "computed"
+    click.echo(f"  {record.name:<9} {state} {record.rows:>6} rows {record.seconds:8.2f} s  {record.key[:12]}", err=True)
+
+
+def input_options(command: Callable[..., Any]) -> Callable[..., Any]:
+    options = [
+        click.option("--input", "input_path", required=True, type=click.Path(path_type=Path), help="KITTI odometry root (with sequences/ and poses/) plus --sequence, or one sequence folder."),
+        click.option("--sequence", help="Sequence of a KITTI root, e.g. 00."),
+        click.option("--frames", help="Frames A:B (B exclusive, either side optional), e.g. 0:150."),
+        click.option("--pipeline", default="icp", show_default=True, help="Name in pipelines/ or a path to a pipeline TOML file."),
+        click.option("--cache-dir", type=click.Path(path_type=Path), help="Cache of stage outputs [default: $INAF_CACHE_DIR or ./.inaf-cache]."),
+        click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE", help="Override a stage setting, e.g. icp_qe.voxel_size=0.8 (repeatable)."),
+    ]
+    for option in reversed(options):
+        command = option(command)
+    return command
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="inaf-batch")
+def main() -> None:
+    """LiDAR SLAM batch processor: a DAG of cached stages from a drive to a trajectory, a map and
+    KITTI-format metrics."""
+
+
+@main.command()
+@input_options
+@click.option("--out", type=click.Path(path_type=Path), default=Path("inaf-out"), show_default=True, help="Folder for trajectories, metrics, plots and manifest.json.")
+@click.option("--only", help="Recompute this stage from the cached stages before it (and refresh what depends on it).")
+@click.option("--from", "from_stage", help="Recompute this stage and every stage after it.")
+@click.option("--until", help="Stop after this stage.")
+@click.option("--force", multiple=True, help="Recompute this stage even when cached (repeatable).")
+@friendly_errors
+def run(input_path: Path, sequence: str | None, frames: str | None, pipeline: str, cache_dir: Path | None, overrides: tuple[str, ...], out: Path, only: str | None, from_stage: str | None, until: str | None, force: tuple[str, ...]) -> None:
+    """Run a pipeline on a drive and write its outputs to --out."""
+    from inaf_batch import api
+
+    result = api.run(
+        input_path,
+        sequence=sequence,
+        pipeline=pipeline,
+        out=out,
+        cache_dir=cache_dir,
+        overrides=overrides,
+        frames=frames,
+        only=only,
+        from_stage=from_stage,
+        until=until,
+        force=force,
+        progress=tqdm_progress,
+        on_stage=_print_record,
+    )
+    metrics = result.metrics
+    click.echo(f"outputs in {result.out}/")
+    if metrics is not None:
+        segment = "n/a (path < 100 m)" if metrics["t_err_pct"] is None else f"{metrics['t_err_pct']:.3f} % / {metrics['r_err_deg_per_100m']:.4f} deg/100m"
+        click.echo(f"t_err / r_err: {segment}   ATE RMSE: {metrics['ate_rmse_m']:.4f} m   RPE: {metrics['rpe_trans_m']:.4f} m, {metrics['rpe_rot_deg']:.4f} deg   {metrics['frames']} frames, {metrics['path_length_m']:.1f} m, {metrics['fps']} frames/s")
+
+
+@main.command()
+@input_options
+@friendly_errors
+def stages(input_path: Path, sequence: str | None, frames: str | None, pipeline: str, cache_dir: Path | None, overrides: tuple[str, ...]) -> None:
+    """Show the plan: each stage, its cache key and whether it is cached."""
+    from inaf_batch import api
+
+    planned, source, store, resolved = api.plan_run(input_path, sequence=sequence, pipeline=pipeline, cache_dir=cache_dir, overrides=overrides, frames=frames)
+    click.echo(f"pipeline {resolved.name} on {source.name} ({len(source.frame_ids)} frames), cache {store.root}")
+    for item in planned:
+        state = "cached" if item.cached else "to compute"
+        click.echo(f"  {item.stage.name:<9} v{item.stage.version}  {item.key}  {state}")
+
+
+@main.group()
+def cache() -> None:
+    """Manage the stage cache."""
+
+
+def _store(cache_dir: Path | None) -> Any:
+    from inaf_batch.cache import CacheStore, default_cache_dir
+
+    return CacheStore(cache_dir if cache_dir is not None else default_cache_dir())
+
+
+cache_dir_option = click.option("--cache-dir", type=click.Path(path_type=Path), help="[default: $INAF_CACHE_DIR or ./.inaf-cache]")
+
+
+@cache.command("ls")
+@cache_dir_option
+@friendly_errors
+def cache_ls(cache_dir: Path | None) -> None:
+    """List the entries: stage, key, rows, size, when made."""
+    store = _store(cache_dir)
+    total = 0
+    for stage, key, path in store.entries():
+        try:
+            manifest = json.loads((path / "manifest.json").read_text())
+            size = sum(f["bytes"] for f in manifest["files"].values())
+            total += size
+            click.echo(f"{stage:<9} {key}  {manifest['rows']:>6} rows  {size / 1e6:9.2f} MB  {manifest['created']}")
+        except (OSError, ValueError, KeyError):
+            click.echo(f"{stage:<9} {key}  (broken: run 'inaf-batch cache gc')")
+    click.echo(f"{total / 1e6:.2f} MB in {store.root}")
+
+
+@cache.command("verify")
+@cache_dir_option
+@friendly_errors
+def cache_verify(cache_dir: Path | None) -> None:
+    """Check every entry against its manifest's checksums; exit 1 if any is damaged."""
+    store = _store(cache_dir)
+    bad = 0
+    count = 0
+    for stage, key, path in store.entries():
+        count += 1
+        problem = store.verify(path)
+        if problem:
+            bad += 1
+            click.echo(f"damaged  {stage}/{key}: {problem}")
+    click.echo(f"{count - bad} of {count} entries intact")
+    if bad:
+        sys.exit(EXIT_INTERNAL)
+
+
+@cache.command("gc")
+@cache_dir_option
+@click.option("--older-than", type=float, metavar="DAYS", help="Also remove entries not used for this many days.")
+@click.option("--dry-run", is_flag=True, help="Only list what would be removed.")
+@click.option("--checksums/--no-checksums", default=True, show_default=True, help="Read every file to find damaged entries (sizes only with --no-checksums).")
+@friendly_errors
+def cache_gc(cache_dir: Path | None, older_than: float | None, dry_run: bool, checksums: bool) -> None:
+    """Remove leftovers of interrupted runs, damaged entries, and (with --older-than) unused ones."""
+    removed = _store(cache_dir).gc(older_than_days=older_than, dry_run=dry_run, checksums=checksums)
+    for path in removed:
+        click.echo(f"{'would remove' if dry_run else 'removed'} {path}")
+    click.echo(f"{len(removed)} removed" if not dry_run else f"{len(removed)} to remove")
+
+
+@main.command("eval")
+@click.option("--gt", "gt_path", required=True, type=click.Path(path_type=Path), help="Ground-truth trajectory.")
+@click.option("--est", "est_path", required=True, type=click.Path(path_type=Path), help="Estimated trajectory.")
+@click.option("--format", "fmt", type=click.Choice(["kitti", "tum"]), default="kitti", show_default=True, help="Format of both files.")
+@click.option("--json", "json_path", type=click.Path(path_type=Path), help="Also write the metrics as JSON here.")
+@friendly_errors
+def evaluate(gt_path: Path, est_path: Path, fmt: str, json_path: Path | None) -> None:
+    """KITTI t_err / r_err (100-800 m segments), ATE and RPE of one trajectory against another."""
+    from inaf_batch.evaluation.report import compute_metrics, metrics_markdown
+    from inaf_batch.evaluation.trajectory_io import read_trajectory
+
+    gt = read_trajectory(gt_path, fmt)
+    est = read_trajectory(est_path, fmt)
+    if len(gt.poses) != len(est.poses):
+        raise InputError(est_path, f"has {len(est.poses)} poses, the ground truth {gt_path} has {len(gt.poses)}")
+    metrics = compute_metrics(gt.poses, est.poses, fps=None)
+    click.echo(metrics_markdown(metrics, f"{est_path.name} against {gt_path.name}"))
+    if json_path is not None:
+        json_path.write_text(json.dumps(metrics, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,234 @@
+"""Stages and the runner that plans, keys, reuses and computes them.
+
+A stage is a pure function of its upstream entries, its config section and (for ingest) the
+source: it writes one table of its declared schema. Its key hashes all of that, so a changed
+setting recomputes that stage and the ones after it, and nothing before.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+from inaf_batch.cache import CacheEntry, CacheStore, EntryWriter
+from inaf_batch.config import Pipeline, build_section, stable_hash
+from inaf_batch.errors import ConfigError, InputError
+from inaf_batch.schemas import TableSchema, load_schema
+from inaf_batch.sources.base import Source
+
+ProgressFn = Callable[[Iterable[Any], int, str], Iterator[Any]]
+
+
+def no_progress(items: Iterable[Any], total: int, label: str) -> Iterator[Any]:
+    yield from items
+
+
+@dataclass
+class StageContext:
+    """What a stage's compute function gets: nothing about keys, locks or files."""
+
+    config: Any
+    inputs: dict[str, CacheEntry]
+    source: Source
+    output: EntryWriter
+    progress: ProgressFn = no_progress
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    version: int
+    inputs: tuple[str, ...]
+    config_type: type
+    schema: str
+    compute: Callable[[StageContext], None]
+    reads_source: bool = False  # its key includes the source's fingerprint
+    doc: str = ""
+
+    @property
+    def table_schema(self) -> TableSchema:
+        return load_schema(self.schema)
+
+
+_REGISTRY: dict[str, Stage] = {}
+
+
+def register(stage: Stage) -> Stage:
+    _REGISTRY[stage.name] = stage
+    return stage
+
+
+def registry() -> dict[str, Stage]:
+    import inaf_batch.stages  # noqa: F401  (registers every stage on import)
+
+    return dict(_REGISTRY)
+
+
+@dataclass(frozen=True)
+class PlannedStage:
+    stage: Stage
+    config: Any
+    key: str
+    cached: bool
+
+
+@dataclass(frozen=True)
+class StageRecord:
+    name: str
+    key: str
+    cached: bool
+    seconds: float
+    rows: int
+    compute_seconds: float  # what computing it took when it was computed, cached or not now
+
+
+@dataclass(frozen=True)
+class Selection:
+    """Which stages to (re)compute: at most one of only / from_stage / until, plus forced ones."""
+
+    only: str | None = None
+    from_stage: str | None = None
+    until: str | None = None
+    force: tuple[str, ...] = field(default_factory=tuple)
+
+    def check(self, names: tuple[str, ...]) -> None:
+        chosen = [v for v in (self.only, self.from_stage, self.until) if v is not None]
+        if len(chosen) > 1:
+            raise ConfigError("--only/--from/--until", "use at most one of them")
+        for name in [*chosen, *self.force]:
+            if name not in names:
+                raise ConfigError(f"stage '{name}'", f"is not in this pipeline (stages: {', '.join(names)})")
+
+
+def ordered_stages(pipeline: Pipeline) -> list[Stage]:
+    """The pipeline's stages, checked to exist and to come after their inputs."""
+    stages = registry()
+    seen: set[str] = set()
+    ordered = []
+    for name in pipeline.stages:
+        if name not in stages:
+            raise ConfigError(pipeline.path, f"unknown stage '{name}' (known: {', '.join(sorted(stages))})")
+        stage = stages[name]
+        missing = [i for i in stage.inputs if i not in seen]
+        if missing:
+            raise ConfigError(pipeline.path, f"stage '{name}' needs {', '.join(missing)} before it")
+        seen.add(name)
+        ordered.append(stage)
+    unknown = set(pipeline.sections) - set(stages)
+    if unknown:
+        raise ConfigError(pipeline.path, f"settings for unknown stage(s): {', '.join(sorted(unknown))}")
+    return ordered
+
+
+def split_overrides(overrides: Iterable[tuple[str, str, Any]], stage_names: Iterable[str]) -> dict[str, dict[str, Any]]:
+    by_section: dict[str, dict[str, Any]] = {}
+    names = set(stage_names)
+    for section, key, value in overrides:
+        if section not in names:
+            raise ConfigError("--set", f"no stage '{section}' in this pipeline (stages: {', '.join(sorted(names))})")
+        by_section.setdefault(section, {})[key] = value
+    return by_section
+
+
+def plan(
+    pipeline: Pipeline,
+    source: Source,
+    store: CacheStore,
+    overrides: Iterable[tuple[str, str, Any]] = (),
+    extra_key: dict[str, str] | None = None,
+) -> list[PlannedStage]:
+    """Resolve every stage's config and key, in order, and see which are already cached."""
+    stages = ordered_stages(pipeline)
+    by_section = split_overrides(overrides, (s.name for s in stages))
+    keys: dict[str, str] = {}
+    planned = []
+    fingerprint = source.fingerprint()
+    for stage in stages:
+        config = build_section(stage.name, stage.config_type, pipeline.sections.get(stage.name, {}), by_section.get(stage.name, {}))
+        key = stable_hash(
+            {
+                "stage": stage.name,
+                "version": stage.version,
+                "schema": stage.schema,
+                "config": config,
+                "inputs": {name: keys[name] for name in stage.inputs},
+                "source": fingerprint if stage.reads_source else None,
+                "extra": (extra_key or {}).get(stage.name),
+            }
+        )[:32]
+        keys[stage.name] = key
+        planned.append(PlannedStage(stage, config, key, cached=store.contains(stage.name, key)))
+    return planned
+
+
+def _wanted(planned: list[PlannedStage], selection: Selection) -> tuple[list[PlannedStage], set[str]]:
+    """The stages to visit and the ones to recompute even when cached."""
+    names = tuple(p.stage.name for p in planned)
+    selection.check(names)
+    forced = set(selection.force)
+    visit = planned
+    if selection.until is not None:
+        visit = planned[: names.index(selection.until) + 1]
+    if selection.from_stage is not None:
+        forced |= set(names[names.index(selection.from_stage) :])
+    if selection.only is not None:
+        forced.add(selection.only)
+    return visit, forced
+
+
+def run(
+    planned: list[PlannedStage],
+    source: Source,
+    store: CacheStore,
+    selection: Selection = Selection(),
+    progress: ProgressFn = no_progress,
+    on_stage: Callable[[StageRecord], None] | None = None,
+) -> tuple[list[StageRecord], dict[str, CacheEntry]]:
+    """Compute what is not cached (or is forced), in order; return a record per stage visited."""
+    visit, forced = _wanted(planned, selection)
+    upstream_only = set()
+    if selection.only is not None:
+        index = [p.stage.name for p in planned].index(selection.only)
+        upstream_only = {p.stage.name for p in planned[:index]}
+    entries: dict[str, CacheEntry] = {}
+    records = []
+    for item in visit:
+        name = item.stage.name
+        started = time.perf_counter()
+        with store.lock(name, item.key):
+            entry = None if name in forced else store.lookup(name, item.key)
+            cached = entry is not None
+            if entry is None:
+                if name in upstream_only:
+                    raise InputError(f"stage '{name}'", f"is not cached, so --only {selection.only} cannot run; run without --only first")
+                entry = _compute(item, entries, source, store, progress)
+        entries[name] = entry
+        record = StageRecord(
+            name=name,
+            key=item.key,
+            cached=cached,
+            seconds=round(time.perf_counter() - started, 6),
+            rows=entry.rows,
+            compute_seconds=float(entry.manifest.get("seconds", 0.0)),
+        )
+        records.append(record)
+        if on_stage is not None:
+            on_stage(record)
+    return records, entries
+
+
+def _compute(item: PlannedStage, entries: dict[str, CacheEntry], source: Source, store: CacheStore, progress: ProgressFn) -> CacheEntry:
+    stage = item.stage
+    started = time.perf_counter()
+    with store.writer(stage.name, item.key, stage.table_schema) as writer:
+        context = StageContext(
+            config=item.config,
+            inputs={name: entries[name] for name in stage.inputs},
+            source=source,
+            output=writer,
+            progress=progress,
+        )
+        stage.compute(context)
+        return writer.commit(seconds=time.perf_counter() - started)

@@ -1,0 +1,122 @@
+"""The files a run leaves in --out, made from the cached entries (so a fully cached run still
+writes them): trajectories in the ground truth's frame, the run manifest, metrics and plots.
+Each file is written to a temporary name and renamed, so a reader never sees half a file."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+from collections.abc import Callable
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from inaf_batch.cache import CacheEntry
+from inaf_batch.dag import StageRecord
+from inaf_batch.evaluation.report import metrics_markdown, plot_segment_errors, plot_top_view
+from inaf_batch.evaluation.trajectory_io import write_kitti, write_tum
+from inaf_batch.geometry.frames import sensor_to_reference
+from inaf_batch.stages.metrics import ground_truth
+from inaf_batch.stages.tables import fixed_column, poses_column
+
+TRAJECTORY_STAGES = ("odometry",)  # the last of these in the run gives the exported trajectory
+_PACKAGES = ("inaf-batch", "numpy", "pyarrow", "open3d", "scipy", "gtsam", "torch", "click")
+
+
+def versions() -> dict[str, str]:
+    found = {"python": platform.python_version()}
+    for name in _PACKAGES:
+        try:
+            found[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            continue
+    return found
+
+
+def _atomic(path: Path, write: Callable[[Path], None]) -> None:
+    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")  # keeps the suffix for writers that read it
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _write_text(path: Path, text: str) -> None:
+    _atomic(path, lambda tmp: tmp.write_text(text))
+
+
+def throughput(records: list[StageRecord], frames: int) -> float | None:
+    """Frames per second of computing the whole pipeline once (cached stages count what they took
+    when they were computed), so the figure does not depend on what the cache held."""
+    seconds = sum(r.compute_seconds for r in records)
+    return round(frames / seconds, 3) if seconds > 0 else None
+
+
+def export_run(
+    out: Path,
+    records: list[StageRecord],
+    entries: dict[str, CacheEntry],
+    context: dict[str, Any],
+) -> dict[str, Any]:
+    """Write every output the computed stages allow; return the run manifest."""
+    out.mkdir(parents=True, exist_ok=True)
+    manifest: dict[str, Any] = {
+        **context,
+        "stages": [{"name": r.name, "key": r.key, "cached": r.cached, "seconds": r.seconds, "rows": r.rows} for r in records],
+        "versions": versions(),
+    }
+    scans = entries.get("ingest")
+    if scans is not None:
+        manifest["dropped_nonfinite"] = scans.meta.get("dropped_nonfinite", 0)
+        manifest["points"] = scans.meta.get("points")
+    trajectory_stage = next((name for name in reversed(TRAJECTORY_STAGES) if name in entries), None)
+    if scans is not None and trajectory_stage is not None:
+        manifest["trajectory_frame"] = scans.meta.get("gt_frame") or "sensor"
+        _export_trajectory(out, scans, entries[trajectory_stage])
+        manifest["outputs"] = ["trajectory_kitti.txt", "trajectory_tum.txt", "trajectory.parquet"]
+    metrics_entry = entries.get("metrics")
+    if metrics_entry is not None and metrics_entry.meta.get("metrics") is not None:
+        metrics = dict(metrics_entry.meta["metrics"])
+        metrics["fps"] = throughput(records, metrics["frames"])
+        _export_metrics(out, metrics, scans, entries[trajectory_stage], context.get("title", "run"))
+        manifest.setdefault("outputs", []).extend(["metrics.json", "metrics.md", "trajectory.png"])
+        manifest["metrics"] = {k: metrics[k] for k in ("t_err_pct", "r_err_deg_per_100m", "ate_rmse_m", "fps")}
+    _write_text(out / "manifest.json", json.dumps(manifest, indent=2) + "\n")
+    return manifest
+
+
+def _estimate(scans: CacheEntry, trajectory: CacheEntry) -> tuple[pa.Table, np.ndarray, np.ndarray | None]:
+    table = trajectory.read_table(columns=["frame", "stamp", "pose"])
+    truth = ground_truth(scans)
+    gt = None if truth is None else truth[1]
+    poses = sensor_to_reference(poses_column(table, "pose"), scans.meta["sensor_to_gt"], None if gt is None else gt[0])
+    return table, poses, gt
+
+
+def _export_trajectory(out: Path, scans: CacheEntry, trajectory: CacheEntry) -> None:
+    table, poses, _ = _estimate(scans, trajectory)
+    stamps = table.column("stamp").to_numpy()
+    _atomic(out / "trajectory_kitti.txt", lambda tmp: write_kitti(tmp, poses))
+    _atomic(out / "trajectory_tum.txt", lambda tmp: write_tum(tmp, poses, stamps))
+    frame = scans.meta.get("gt_frame") or "sensor"
+    exported = pa.table(
+        {"frame": table.column("frame"), "stamp": table.column("stamp"), "pose": fixed_column(poses, 16)},
+        metadata={b"frame": frame.encode(), b"layout": b"pose: row-major 4x4"},
+    )
+    _atomic(out / "trajectory.parquet", lambda tmp: pq.write_table(exported, tmp, compression="zstd"))
+
+
+def _export_metrics(out: Path, metrics: dict[str, Any], scans: CacheEntry, trajectory: CacheEntry, title: str) -> None:
+    _, poses, gt = _estimate(scans, trajectory)
+    _write_text(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
+    _write_text(out / "metrics.md", metrics_markdown(metrics, title))
+    _atomic(out / "trajectory.png", lambda tmp: plot_top_view(gt, poses, tmp, title))
+    if metrics.get("segments"):
+        _atomic(out / "segment_errors.png", lambda tmp: plot_segment_errors(metrics["per_length"], tmp))

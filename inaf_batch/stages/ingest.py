@@ -1,0 +1,102 @@
+"""ingest: the source's scans -> the `scans` table, in row groups; non-finite points dropped and
+counted; ground truth and the sensor -> ground-truth transform carried along."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+
+from inaf_batch.dag import Stage, StageContext, register
+from inaf_batch.schemas import load_schema
+from inaf_batch.sources.base import Scan
+from inaf_batch.stages.streaming import prefetch
+from inaf_batch.stages.tables import fixed_column, list_column
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    row_group_scans: int = 8  # scans per Parquet row group: what a reader holds at once
+
+    def __post_init__(self) -> None:
+        if self.row_group_scans < 1:
+            raise ValueError("row_group_scans must be at least 1")
+
+
+def _batch(scans: list[Scan], gt: list[np.ndarray | None]) -> pa.Table:
+    points = [s.points for s in scans]
+    has_gt = np.array([g is not None for g in gt])
+    gt_rows = np.stack([g if g is not None else np.full((4, 4), np.nan) for g in gt])
+    times = [s.point_time for s in scans]
+    point_time = (
+        pa.nulls(len(scans), type=pa.list_(pa.float32()))
+        if all(t is None for t in times)
+        else list_column([t if t is not None else np.zeros(len(s.points), np.float32) for t, s in zip(times, scans)], pa.float32())
+    )
+    return pa.table(
+        {
+            "frame": pa.array([s.frame for s in scans], type=pa.int32()),
+            "stamp": pa.array([s.stamp for s in scans], type=pa.float64()),
+            "x": list_column([p[:, 0] for p in points], pa.float32()),
+            "y": list_column([p[:, 1] for p in points], pa.float32()),
+            "z": list_column([p[:, 2] for p in points], pa.float32()),
+            "intensity": list_column([p[:, 3] for p in points], pa.float32()),
+            "point_time": point_time,
+            "gt_pose": fixed_column(gt_rows, 16, nulls=~has_gt),
+        },
+        schema=load_schema("scans").arrow,
+    )
+
+
+def _finite(scan: Scan) -> tuple[Scan, int]:
+    keep = np.isfinite(scan.points).all(axis=1)
+    dropped = int(keep.size - keep.sum())
+    if not dropped:
+        return scan, 0
+    point_time = None if scan.point_time is None else scan.point_time[keep]
+    return Scan(scan.frame, scan.stamp, np.ascontiguousarray(scan.points[keep]), point_time), dropped
+
+
+def compute(ctx: StageContext) -> None:
+    source = ctx.source
+    gt_poses = source.gt_poses
+    writer = ctx.output.table(row_group_rows=ctx.config.row_group_scans)
+    pending: list[Scan] = []
+    pending_gt: list[np.ndarray | None] = []
+    dropped = points = 0
+    total = len(source.frame_ids)
+    for index, scan in enumerate(ctx.progress(prefetch(source.scans(), depth=4), total, "ingest")):
+        scan, lost = _finite(scan)
+        dropped += lost
+        points += len(scan.points)
+        pending.append(scan)
+        pending_gt.append(None if gt_poses is None else gt_poses[index])
+        if len(pending) == ctx.config.row_group_scans:
+            writer.write(_batch(pending, pending_gt))
+            pending, pending_gt = [], []
+    if pending:
+        writer.write(_batch(pending, pending_gt))
+    ctx.output.meta.update(
+        {
+            "source": source.name,
+            "gt_frame": source.gt_frame if gt_poses is not None else None,
+            "sensor_to_gt": np.asarray(source.sensor_to_gt, dtype=np.float64).reshape(-1).tolist(),
+            "points": points,
+            "dropped_nonfinite": dropped,
+        }
+    )
+
+
+STAGE = register(
+    Stage(
+        name="ingest",
+        version=1,
+        inputs=(),
+        config_type=IngestConfig,
+        schema="scans",
+        compute=compute,
+        reads_source=True,
+        doc="scans of the source into the cache, in row groups",
+    )
+)

@@ -1,0 +1,54 @@
+"""odometry: the relative motions of the chosen head, integrated into a trajectory. Here the head
+is the ICP transform itself; the learned LSTM head joins later."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import pyarrow as pa
+
+from inaf_batch.dag import Stage, StageContext, register
+from inaf_batch.geometry import se3
+from inaf_batch.schemas import load_schema
+from inaf_batch.stages.tables import fixed_column, poses_column
+
+HEADS = ("icp",)
+
+
+@dataclass(frozen=True)
+class OdometryConfig:
+    head: str = "icp"  # which relative motions to integrate
+
+    def __post_init__(self) -> None:
+        if self.head not in HEADS:
+            raise ValueError(f"head must be one of {', '.join(HEADS)}, got '{self.head}'")
+
+
+def compute(ctx: StageContext) -> None:
+    registration = ctx.inputs["icp_qe"].read_table(columns=["frame", "stamp", "relative"])
+    relatives = poses_column(registration, "relative")
+    poses = se3.integrate(relatives)
+    ctx.output.write_table(
+        pa.table(
+            {
+                "frame": registration.column("frame"),
+                "stamp": registration.column("stamp"),
+                "pose": fixed_column(poses, 16),
+                "relative": fixed_column(relatives, 16),
+            },
+            schema=load_schema("trajectory").arrow,
+        )
+    )
+
+
+STAGE = register(
+    Stage(
+        name="odometry",
+        version=1,
+        inputs=("icp_qe",),
+        config_type=OdometryConfig,
+        schema="trajectory",
+        compute=compute,
+        doc="integrates the relative motions into poses",
+    )
+)

@@ -1,0 +1,129 @@
+"""The DAG end to end through the library on real KITTI scans: caching, invalidation, re-runs of
+single stages, failures that leave no entry, and damaged entries recomputed."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import inaf_batch
+from inaf_batch.errors import InputError
+
+FRAMES = 4
+
+
+def _run(root, tmp_path, **kwargs):
+    return inaf_batch.run(root, sequence="00", pipeline="icp", out=tmp_path / "out", cache_dir=tmp_path / "cache", **kwargs)
+
+
+def _state(result):
+    return {r.name: r.cached for r in result.records}
+
+
+def test_second_run_is_all_cached_and_identical(kitti_copy, tmp_path):
+    root = kitti_copy(FRAMES)
+    first = _run(root, tmp_path)
+    assert _state(first) == {"ingest": False, "icp_qe": False, "odometry": False, "metrics": False}
+    trajectory = (tmp_path / "out" / "trajectory_kitti.txt").read_bytes()
+    second = _run(root, tmp_path)
+    assert _state(second) == dict.fromkeys(_state(first), True)
+    assert (tmp_path / "out" / "trajectory_kitti.txt").read_bytes() == trajectory
+    manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    assert [s["cached"] for s in manifest["stages"]] == [True] * 4
+    assert {"name", "key", "cached", "seconds", "rows"} <= set(manifest["stages"][0])
+    assert manifest["versions"]["numpy"] == np.__version__
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert metrics["frames"] == FRAMES and metrics["ate_rmse_m"] >= 0
+    assert metrics["t_err_pct"] is None and "100 m" in metrics["note"]
+
+
+def test_force_and_set_recompute_exactly_what_changed(kitti_copy, tmp_path):
+    root = kitti_copy(FRAMES)
+    _run(root, tmp_path)
+    forced = _run(root, tmp_path, force=["metrics"])
+    assert _state(forced) == {"ingest": True, "icp_qe": True, "odometry": True, "metrics": False}
+    changed = _run(root, tmp_path, overrides=["icp_qe.max_iterations=7"])
+    assert _state(changed) == {"ingest": True, "icp_qe": False, "odometry": False, "metrics": False}
+    again = _run(root, tmp_path, overrides={"icp_qe.max_iterations": 7})
+    assert all(_state(again).values())
+
+
+def test_only_until_and_from(kitti_copy, tmp_path):
+    root = kitti_copy(FRAMES)
+    with pytest.raises(InputError, match="not cached"):
+        _run(root, tmp_path, only="odometry")
+    until = _run(root, tmp_path, until="icp_qe")
+    assert _state(until) == {"ingest": False, "icp_qe": False}
+    only = _run(root, tmp_path, only="odometry")
+    assert _state(only) == {"ingest": True, "icp_qe": True, "odometry": False, "metrics": False}
+    later = _run(root, tmp_path, from_stage="odometry")
+    assert _state(later) == {"ingest": True, "icp_qe": True, "odometry": False, "metrics": False}
+
+
+def test_frames_selection_and_sensor_frame_trajectory(kitti_copy, tmp_path):
+    root = kitti_copy(6)
+    result = _run(root, tmp_path, frames="1:5")
+    assert result.records[0].rows == 4
+    poses = np.loadtxt(tmp_path / "out" / "trajectory_kitti.txt")
+    gt = np.loadtxt(root / "poses" / "00.txt")[1:5]
+    assert poses.shape == (4, 12)
+    assert np.allclose(poses[0], gt[0])  # the estimate starts at the ground truth's first pose
+
+
+def test_a_failing_stage_leaves_no_entry_and_keeps_the_rest(kitti_copy, tmp_path):
+    root = kitti_copy(FRAMES)
+    _run(root, tmp_path, until="ingest")
+    cached_before = sorted(p.name for p in (tmp_path / "cache" / "ingest").iterdir())
+    scan = root / "sequences/00/velodyne/000002.bin"
+    scan.write_bytes(scan.read_bytes()[:-4])
+    with pytest.raises(InputError, match=r"000002\.bin: size"):
+        _run(root, tmp_path)
+    after = sorted(p.name for p in (tmp_path / "cache" / "ingest").iterdir())
+    assert set(cached_before) <= set(after)
+    assert not [name for name in after if name.startswith(".tmp-")]
+
+
+def test_non_finite_points_are_dropped_and_counted(kitti_copy, tmp_path):
+    root = kitti_copy(3)
+    scan = root / "sequences/00/velodyne/000001.bin"
+    points = np.fromfile(scan, dtype=np.float32).reshape(-1, 4)
+    points[:7, 0] = np.nan
+    points[7:9, 2] = np.inf
+    points.tofile(scan)
+    result = _run(root, tmp_path)
+    assert result.manifest["dropped_nonfinite"] == 9
+
+
+def test_a_damaged_entry_is_recomputed(kitti_copy, tmp_path):
+    root = kitti_copy(FRAMES)
+    first = _run(root, tmp_path)
+    key = first.records[1].key
+    table = tmp_path / "cache" / "icp_qe" / key / "table.parquet"
+    data = bytearray(table.read_bytes())
+    data[100] ^= 0x55
+    table.write_bytes(bytes(data))
+    second = _run(root, tmp_path)
+    assert _state(second) == {"ingest": True, "icp_qe": False, "odometry": True, "metrics": True}
+
+
+def test_two_runs_on_one_cache_at_once(kitti_copy, tmp_path):
+    """Both finish, one computes each key while the other waits on its lock, and the outputs agree."""
+    import subprocess
+    import sys
+
+    root = kitti_copy(FRAMES)
+    command = [sys.executable, "-m", "inaf_batch.cli", "run", "--input", str(root), "--sequence", "00", "--cache-dir", str(tmp_path / "cache")]
+    runs = [subprocess.Popen([*command, "--out", str(tmp_path / f"out{i}")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
+    for proc in runs:
+        _, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, err
+    assert (tmp_path / "out0/trajectory_kitti.txt").read_bytes() == (tmp_path / "out1/trajectory_kitti.txt").read_bytes()
+    for stage in ["ingest", "icp_qe", "odometry", "metrics"]:
+        assert len(list((tmp_path / "cache" / stage).glob("*/manifest.json"))) == 1
+        assert not list((tmp_path / "cache" / stage).glob(".tmp-*"))
+    computed = [json.loads((tmp_path / f"out{i}/manifest.json").read_text())["stages"] for i in range(2)]
+    for a, b in zip(*computed):
+        assert a["key"] == b["key"]
+        assert a["cached"] != b["cached"], a["name"]  # exactly one run computed each stage

@@ -17,6 +17,7 @@ import shutil
 import time
 import uuid
 from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -91,11 +92,16 @@ class CacheEntry:
 
 
 class TableWriter:
-    """Streams record batches of one schema into the entry's Parquet file, checked batch by batch."""
+    """Streams record batches of one schema into the entry's Parquet file, checked batch by batch.
+
+    Encoding and compressing a row group happens on a writer thread (pyarrow releases the GIL),
+    so the stage builds the next row group meanwhile; at most one waits to be written."""
 
     def __init__(self, path: Path, schema: TableSchema, row_group_rows: int) -> None:
         self._schema = schema
         self._row_group_rows = row_group_rows
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="parquet-writer")
+        self._pending: Future | None = None
         self._writer = pq.ParquetWriter(
             path,
             schema.arrow,
@@ -112,11 +118,25 @@ class TableWriter:
             table = pa.Table.from_batches([table])
         table = table.replace_schema_metadata(self._schema.arrow.metadata)
         check(table, self._schema, "output")
-        self._writer.write_table(table, row_group_size=self._row_group_rows)
+        self._wait()
+        self._pending = self._pool.submit(self._writer.write_table, table, row_group_size=self._row_group_rows)
         self.rows += table.num_rows
 
+    def _wait(self) -> None:
+        if self._pending is not None:
+            pending, self._pending = self._pending, None
+            pending.result()  # the writer thread's error, if any, is raised here
+
     def close(self) -> None:
-        self._writer.close()
+        try:
+            self._wait()
+        finally:
+            self._pool.shutdown(wait=True)
+            self._writer.close()
+
+    def abort(self) -> None:
+        with contextlib.suppress(Exception):
+            self.close()
 
 
 @dataclass
@@ -138,6 +158,10 @@ class EntryWriter:
 
     def write_table(self, table: pa.Table) -> None:
         self.table(row_group_rows=max(1, table.num_rows)).write(table)
+
+    def abort(self) -> None:
+        if self._table is not None:
+            self._table.abort()
 
     def commit(self, seconds: float) -> CacheEntry:
         writer = self.table()
@@ -248,12 +272,15 @@ class CacheStore:
             tmp.mkdir(parents=True)
         except OSError as exc:
             raise CacheError(f"{tmp.parent}: cannot write the cache ({exc.strerror})") from None
+        entry = EntryWriter(self, stage, key, schema, tmp)
         try:
-            yield EntryWriter(self, stage, key, schema, tmp)
+            yield entry
         except OSError as exc:
+            entry.abort()
             shutil.rmtree(tmp, ignore_errors=True)
             raise CacheError(f"{tmp.parent}: writing the {stage} entry failed ({exc.strerror or exc})") from None
         except BaseException:
+            entry.abort()
             shutil.rmtree(tmp, ignore_errors=True)
             raise
 

@@ -38,6 +38,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from inaf_batch.geometry import se3
+
 from .quality import RegistrationQuality, compute_quality, point_to_plane_jacobians
 from .voxel_map import VoxelHashMap, voxel_down_sample
 
@@ -162,40 +164,6 @@ class FrameRegistration:
     quality: RegistrationQuality = field(default_factory=RegistrationQuality.none)
 
 
-# --------------------------------------------------------------------------- SE(3)
-def _rotation(omega: np.ndarray) -> np.ndarray:
-    """Rodrigues: rotation matrix of the rotation vector ``omega``."""
-    theta = math.sqrt(float(omega @ omega))
-    if theta < 1e-12:
-        wx, wy, wz = omega
-        return np.array([[1.0, -wz, wy], [wz, 1.0, -wx], [-wy, wx, 1.0]])
-    k = omega / theta
-    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + math.sin(theta) * kx + (1.0 - math.cos(theta)) * (kx @ kx)
-
-
-def _orthonormalized(t: np.ndarray) -> np.ndarray:
-    """``t`` with its rotation block projected onto SO(3) (SVD), so that
-    rounding cannot accumulate over thousands of composed frames."""
-    u, _, vt = np.linalg.svd(t[:3, :3])
-    r = u @ vt
-    if np.linalg.det(r) < 0:  # cannot happen for a near-rotation; be safe
-        u[:, -1] = -u[:, -1]
-        r = u @ vt
-    out = np.eye(4)
-    out[:3, :3] = r
-    out[:3, 3] = t[:3, 3]
-    return out
-
-
-def _inverse(t: np.ndarray) -> np.ndarray:
-    inv = np.eye(4)
-    rt = t[:3, :3].T
-    inv[:3, :3] = rt
-    inv[:3, 3] = -rt @ t[:3, 3]
-    return inv
-
-
 def kernel_weights(residuals: np.ndarray, kernel: str, scale: float) -> np.ndarray:
     """IRLS weights w(r) = rho'(r)/r of the robust kernel at ``scale``."""
     if kernel == "none":
@@ -282,7 +250,7 @@ def align_point_to_plane(
         delta = _truncated_solve(hess, grad, degeneracy * float(w.sum()))
         if delta is None:
             break
-        d_rot = _rotation(delta[:3])
+        d_rot = se3.so3_exp(delta[:3])
         rot = d_rot @ rot
         trans = d_rot @ trans + delta[3:]
         step = math.sqrt(float(delta @ delta))
@@ -433,9 +401,10 @@ class ScanToMapOdometry:
         guess = self.predict()
         estimate, quality = self.register(source, guess)
         if self.frames > 0:
-            self.threshold.update(_inverse(guess) @ estimate)
-        pose = _orthonormalized(estimate)
-        relative = _inverse(self.last_pose) @ pose
+            self.threshold.update(se3.inverse(guess) @ estimate)
+        # Projected onto SO(3), so rounding cannot accumulate over thousands of composed frames.
+        pose = se3.make_pose(se3.orthonormalize(estimate[:3, :3]), estimate[:3, 3])
+        relative = se3.inverse(self.last_pose) @ pose
         self.update_map(for_map, pose)
         self.last_delta = relative
         self.last_pose = pose

@@ -29,13 +29,17 @@ DEFAULT_INPUT = ROOT / "tests/data/kitti_real_00_f01-10"
 
 
 def run_ours(input_path: Path, sequence: str, frames: str | None) -> tuple[float, float, np.ndarray]:
-    """(pipeline seconds, icp_qe seconds, sensor-frame poses) of one cold run."""
+    """(seconds of a cold run of the whole pipeline, seconds of the icp_qe stage run alone on
+    cached scans, poses in the ground truth's frame)."""
     with tempfile.TemporaryDirectory() as tmp:
+        options = dict(sequence=sequence, frames=frames, pipeline="icp", out=Path(tmp) / "out")
         started = time.perf_counter()
-        result = inaf_batch.run(input_path, sequence=sequence, frames=frames, pipeline="icp", out=Path(tmp) / "out", cache_dir=Path(tmp) / "cache")
+        inaf_batch.run(input_path, cache_dir=Path(tmp) / "cold", **options)
         total = time.perf_counter() - started
-        icp_seconds = next(r.compute_seconds for r in result.records if r.name == "icp_qe")
         poses = np.loadtxt(Path(tmp) / "out" / "trajectory_kitti.txt").reshape(-1, 3, 4)
+        inaf_batch.run(input_path, cache_dir=Path(tmp) / "warm", until="ingest", **options)
+        warm = inaf_batch.run(input_path, cache_dir=Path(tmp) / "warm", until="icp_qe", **options)
+        icp_seconds = next(r.seconds for r in warm.records if r.name == "icp_qe")
     return total, icp_seconds, poses
 
 
@@ -99,7 +103,7 @@ def main() -> None:
     print(f"{'':32}{'frames/s':>10}{'ratio to KISS-ICP':>20}")
     print(f"{'KISS-ICP 1.3.0 (read + register)':32}{frames / kiss_s:10.1f}{1.0:20.2f}")
     print(f"{'icp pipeline, cold (all stages)':32}{frames / pipeline_s:10.1f}{kiss_s / pipeline_s:20.2f}")
-    print(f"{'icp_qe stage alone':32}{frames / icp_s:10.1f}{kiss_s / icp_s:20.2f}")
+    print(f"{'icp_qe stage on cached scans':32}{frames / icp_s:10.1f}{kiss_s / icp_s:20.2f}")
     ours_step = np.linalg.norm(se3.relative_poses(our_poses)[1:, :3, 3], axis=1)
     kiss_step = np.linalg.norm(se3.relative_poses(kiss_poses)[1:, :3, 3], axis=1)
     between = se3.inverse(se3.relative_poses(our_poses)[1:]) @ se3.relative_poses(kiss_poses)[1:]

@@ -16,7 +16,7 @@ import os
 import shutil
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -97,8 +97,9 @@ class TableWriter:
     Encoding and compressing a row group happens on a writer thread (pyarrow releases the GIL),
     so the stage builds the next row group meanwhile; at most one waits to be written."""
 
-    def __init__(self, path: Path, schema: TableSchema, row_group_rows: int) -> None:
+    def __init__(self, path: Path, schema: TableSchema, row_group_rows: int, listener: Callable[[pa.Table], None] | None = None) -> None:
         self._schema = schema
+        self._listener = listener  # sees each checked row group (a downstream stage streaming it)
         self._row_group_rows = row_group_rows
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="parquet-writer")
         self._pending: Future | None = None
@@ -121,6 +122,8 @@ class TableWriter:
         self._wait()
         self._pending = self._pool.submit(self._writer.write_table, table, row_group_size=self._row_group_rows)
         self.rows += table.num_rows
+        if self._listener is not None:
+            self._listener(table)
 
     def _wait(self) -> None:
         if self._pending is not None:
@@ -149,11 +152,12 @@ class EntryWriter:
     schema: TableSchema
     tmp: Path
     meta: dict[str, Any] = field(default_factory=dict)
+    listener: Callable[[pa.Table], None] | None = None
     _table: TableWriter | None = None
 
     def table(self, row_group_rows: int = 8) -> TableWriter:
         if self._table is None:
-            self._table = TableWriter(self.tmp / TABLE, self.schema, row_group_rows)
+            self._table = TableWriter(self.tmp / TABLE, self.schema, row_group_rows, self.listener)
         return self._table
 
     def write_table(self, table: pa.Table) -> None:
@@ -304,7 +308,7 @@ class CacheStore:
         removed: list[Path] = []
         cutoff = time.time() - older_than_days * 86400 if older_than_days is not None else None
         for path in self.leftovers():
-            if time.time() - path.stat().st_mtime > 3600 or not _owner_alive(path):
+            if not _owner_alive(path):  # a live writer's folder is work in progress
                 removed.append(path)
         for _, _, path in self.entries():
             if self._problem(path, full=checksums) or (cutoff is not None and path.stat().st_mtime < cutoff):

@@ -17,6 +17,7 @@ from inaf_batch.config import Pipeline, build_section, stable_hash
 from inaf_batch.errors import ConfigError, InputError
 from inaf_batch.schemas import TableSchema, load_schema
 from inaf_batch.sources.base import Source
+from inaf_batch.streaming_handoff import StreamedInput, join_upstream, run_upstream
 
 ProgressFn = Callable[[Iterable[Any], int, str], Iterator[Any]]
 
@@ -45,6 +46,7 @@ class Stage:
     schema: str
     compute: Callable[[StageContext], None]
     reads_source: bool = False  # its key includes the source's fingerprint
+    streams: bool = False  # a stage reading this one may start before it is committed
     doc: str = ""
 
     @property
@@ -188,41 +190,72 @@ def run(
 ) -> tuple[list[StageRecord], dict[str, CacheEntry]]:
     """Compute what is not cached (or is forced), in order; return a record per stage visited."""
     visit, forced = _wanted(planned, selection)
-    upstream_only = set()
+    upstream_only: set[str] = set()
     if selection.only is not None:
         index = [p.stage.name for p in planned].index(selection.only)
         upstream_only = {p.stage.name for p in planned[:index]}
     entries: dict[str, CacheEntry] = {}
-    records = []
-    for item in visit:
-        name = item.stage.name
-        started = time.perf_counter()
-        with store.lock(name, item.key):
-            entry = None if name in forced else store.lookup(name, item.key)
-            cached = entry is not None
-            if entry is None:
-                if name in upstream_only:
-                    raise InputError(f"stage '{name}'", f"is not cached, so --only {selection.only} cannot run; run without --only first")
-                entry = _compute(item, entries, source, store, progress)
-        entries[name] = entry
+    records: list[StageRecord] = []
+
+    def reuse(item: PlannedStage) -> CacheEntry | None:
+        entry = None if item.stage.name in forced else store.lookup(item.stage.name, item.key)
+        if entry is None and item.stage.name in upstream_only:
+            raise InputError(f"stage '{item.stage.name}'", f"is not cached, so --only {selection.only} cannot run; run without --only first")
+        return entry
+
+    def done(item: PlannedStage, entry: CacheEntry, cached: bool, started: float, seconds: float | None = None) -> None:
+        entries[item.stage.name] = entry
         record = StageRecord(
-            name=name,
+            name=item.stage.name,
             key=item.key,
             cached=cached,
-            seconds=round(time.perf_counter() - started, 6),
+            seconds=round(time.perf_counter() - started if seconds is None else seconds, 6),
             rows=entry.rows,
             compute_seconds=float(entry.manifest.get("seconds", 0.0)),
         )
         records.append(record)
         if on_stage is not None:
             on_stage(record)
+
+    position = 0
+    while position < len(visit):
+        item = visit[position]
+        partner = visit[position + 1] if position + 1 < len(visit) else None
+        started = time.perf_counter()
+        with store.lock(item.stage.name, item.key):
+            entry = reuse(item)
+            if entry is not None:
+                done(item, entry, True, started)
+                position += 1
+                continue
+            if partner is not None and item.stage.streams and item.stage.name in partner.stage.inputs:
+                with store.lock(partner.stage.name, partner.key):
+                    if reuse(partner) is None:
+                        upstream, downstream = _compute_streamed(item, partner, entries, source, store, progress)
+                        done(item, upstream, False, started, seconds=float(upstream.manifest["seconds"]))
+                        done(partner, downstream, False, started)
+                        position += 2
+                        continue
+            done(item, _compute(item, entries, source, store, progress), False, started)
+            position += 1
     return records, entries
 
 
-def _compute(item: PlannedStage, entries: dict[str, CacheEntry], source: Source, store: CacheStore, progress: ProgressFn) -> CacheEntry:
+def _compute(
+    item: PlannedStage,
+    entries: dict[str, Any],
+    source: Source,
+    store: CacheStore,
+    progress: ProgressFn,
+    listener: Callable[[Any], None] | None = None,
+    overlapped: Callable[[], float] = lambda: 0.0,
+) -> CacheEntry:
+    """Run one stage into a new entry. The manifest's seconds are what the stage added to the
+    run: `overlapped()` gives the part of its wall time spent alongside a streamed input."""
     stage = item.stage
     started = time.perf_counter()
     with store.writer(stage.name, item.key, stage.table_schema) as writer:
+        writer.listener = listener
         context = StageContext(
             config=item.config,
             inputs={name: entries[name] for name in stage.inputs},
@@ -231,4 +264,31 @@ def _compute(item: PlannedStage, entries: dict[str, CacheEntry], source: Source,
             progress=progress,
         )
         stage.compute(context)
-        return writer.commit(seconds=time.perf_counter() - started)
+        return writer.commit(seconds=max(0.0, time.perf_counter() - started - overlapped()))
+
+
+def _compute_streamed(
+    upstream: PlannedStage,
+    downstream: PlannedStage,
+    entries: dict[str, CacheEntry],
+    source: Source,
+    store: CacheStore,
+    progress: ProgressFn,
+) -> tuple[CacheEntry, CacheEntry]:
+    """The upstream stage on a thread, its reader here on the row groups as they are written."""
+    streamed = StreamedInput(upstream.stage.name, rows=len(source.frame_ids))
+    future, pool = run_upstream(lambda: _compute(upstream, entries, source, store, no_progress, listener=streamed.publish), streamed)
+    inputs: dict[str, Any] = {**entries, upstream.stage.name: streamed}
+
+    def upstream_seconds() -> float:
+        # The reader sees the end of the stream only once the writer has committed, so the
+        # upstream's whole time overlaps the reader's.
+        return float(future.result().manifest["seconds"]) if future.done() and not future.exception() else 0.0
+
+    try:
+        downstream_entry = _compute(downstream, inputs, source, store, progress, overlapped=upstream_seconds)
+    except BaseException:
+        join_upstream(future, pool, streamed, downstream_failed=True)  # the upstream's own error wins
+        raise
+    upstream_entry = join_upstream(future, pool, streamed, downstream_failed=False)
+    return upstream_entry, downstream_entry

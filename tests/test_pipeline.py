@@ -83,6 +83,20 @@ def test_a_failing_stage_leaves_no_entry_and_keeps_the_rest(kitti_copy, tmp_path
     after = sorted(p.name for p in (tmp_path / "cache" / "ingest").iterdir())
     assert set(cached_before) <= set(after)
     assert not [name for name in after if name.startswith(".tmp-")]
+    # icp_qe was reading ingest's row groups as they came: it leaves nothing either
+    assert not [p for p in (tmp_path / "cache" / "icp_qe").iterdir() if p.is_dir()]
+
+
+def test_streamed_and_sequential_runs_write_the_same_bytes(kitti_copy, tmp_path):
+    """ingest hands its row groups to icp_qe while writing them; the entries must not depend on it."""
+    root = kitti_copy(FRAMES)
+    streamed = inaf_batch.run(root, sequence="00", out=tmp_path / "a", cache_dir=tmp_path / "ca", overrides=["ingest.row_group_scans=1"])
+    inaf_batch.run(root, sequence="00", out=tmp_path / "b", cache_dir=tmp_path / "cb", until="ingest", overrides=["ingest.row_group_scans=1"])
+    sequential = inaf_batch.run(root, sequence="00", out=tmp_path / "b", cache_dir=tmp_path / "cb", overrides=["ingest.row_group_scans=1"])
+    assert [r.cached for r in sequential.records] == [True, False, False, False]
+    for a, b in zip(streamed.records, sequential.records):
+        assert a.key == b.key
+        assert (tmp_path / "ca" / a.name / a.key / "table.parquet").read_bytes() == (tmp_path / "cb" / b.name / b.key / "table.parquet").read_bytes()
 
 
 def test_non_finite_points_are_dropped_and_counted(kitti_copy, tmp_path):

@@ -97,6 +97,7 @@ STAGE = register(
         schema="scans",
         compute=compute,
         reads_source=True,
+        streams=True,
         doc="scans of the source into the cache, in row groups",
     )
 )

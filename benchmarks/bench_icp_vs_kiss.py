@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 import inaf_batch
+from inaf_batch.evaluation.peers import kiss_icp_poses
 from inaf_batch.geometry import se3
 from inaf_batch.sources.base import FrameSelection
 from inaf_batch.sources.kitti import KittiSource, read_bin
@@ -44,22 +45,10 @@ def run_ours(input_path: Path, sequence: str, frames: str | None) -> tuple[float
 
 
 def run_kiss(bins: list[Path]) -> tuple[float, np.ndarray]:
-    from kiss_icp.config import KISSConfig
-    from kiss_icp.kiss_icp import KissICP
-
-    config = KISSConfig()
-    config.data.max_range = 100.0
-    config.data.min_range = 0.0
-    config.data.deskew = False
-    config.mapping.voxel_size = 1.0
-    odometry = KissICP(config)
-    poses = []
+    """Seconds from reading the first .bin to the last pose, and the poses."""
     started = time.perf_counter()
-    for path in bins:
-        points = read_bin(path)[:, :3].astype(np.float64)
-        odometry.register_frame(points, np.zeros(len(points)))
-        poses.append(odometry.last_pose.copy())
-    return time.perf_counter() - started, np.asarray(poses)
+    poses = kiss_icp_poses(read_bin(path) for path in bins)
+    return time.perf_counter() - started, poses
 
 
 def to_4x4(lines: np.ndarray) -> np.ndarray:

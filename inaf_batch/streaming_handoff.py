@@ -34,16 +34,13 @@ class StreamedInput:
 
     def publish(self, table: pa.Table) -> None:
         """Called by the upstream writer for each row group; blocks while the reader is behind."""
-        while not self._closed.is_set():
-            try:
-                self._queue.put(table, timeout=0.1)
-                return
-            except queue.Full:
-                continue
+        self._put(table)
 
     def finish(self, error: BaseException | None = None) -> None:
-        item = _END if error is None else error
-        while not self._closed.is_set():
+        self._put(_END if error is None else error)
+
+    def _put(self, item: object) -> None:
+        while not self._closed.is_set():  # a closed stream drops what comes: no reader is left
             try:
                 self._queue.put(item, timeout=0.1)
                 return

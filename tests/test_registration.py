@@ -236,20 +236,9 @@ def test_degenerate_scenes_have_small_eigenvalues(street):
 # ------------------------------------------------------------------------- real KITTI
 def test_kitti_matches_kiss_icp(kitti_scans):
     pytest.importorskip("kiss_icp")
-    from kiss_icp.config import KISSConfig
-    from kiss_icp.kiss_icp import KissICP
+    from inaf_batch.evaluation.peers import kiss_icp_poses
 
-    cfg = KISSConfig()
-    cfg.data.max_range = 100.0
-    cfg.data.min_range = 0.0
-    cfg.data.deskew = False
-    cfg.mapping.voxel_size = 1.0
-    kiss = KissICP(cfg)
-    kiss_poses = []
-    for scan in kitti_scans:
-        pts = scan[:, :3].astype(np.float64)
-        kiss.register_frame(pts, np.zeros(len(pts)))
-        kiss_poses.append(kiss.last_pose.copy())
+    kiss_poses = kiss_icp_poses(kitti_scans)
     kiss_rel = [np.linalg.inv(a) @ b for a, b in zip(kiss_poses[:-1], kiss_poses[1:])]
 
     regs = run([s[:, :3] for s in kitti_scans])

@@ -11,7 +11,10 @@ The module has three parts:
   ``structured_dtype`` (fields -> numpy dtype), which both directions use;
 - ``LAYOUTS``: the layouts of the drivers users record, as data (see ``Layout``);
 - ``encode``: (N, 4) x, y, z, intensity plus per-point time and ring -> ``EncodedCloud``, the
-  payload of one PointCloud2 message. A decoder (bytes + fields -> arrays) belongs beside it.
+  payload of one PointCloud2 message;
+- ``decode``: any PointCloud2 payload (any field order, datatype, padding, endianness, organised
+  or not) -> ``DecodedCloud`` (x, y, z, intensity, per-point time relative to the stamp, ring),
+  or ``CloudError``; its rules (field names, time units, NaN points) are at its section.
 
 Layouts (offsets in bytes; all little endian):
 
@@ -38,7 +41,8 @@ Layouts (offsets in bytes; all little endian):
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import operator
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -301,4 +305,290 @@ def encode(
         is_bigendian=False,
         data=out.tobytes(),
         is_dense=bool(np.all(np.isfinite(pts[:, :3]))),
+    )
+
+
+# --- Decoding -----------------------------------------------------------------------------------
+#
+# ``decode`` reads any PointCloud2 payload into x, y, z, intensity (+ per-point time, + ring),
+# whole-cloud through a structured numpy view of the bytes (only the fields it uses are in the
+# view, so unknown extra fields cost nothing). The rules:
+#
+# - Fields. Every field is checked (a datatype code outside 1..8, or bytes past ``point_step``,
+#   is an error even on a field that is not used: the message is malformed). Fields of
+#   ``count == 0`` take no bytes and are ignored. The fields used must have ``count == 1``:
+#   ``x``, ``y``, ``z`` (required), the intensity (the first of ``intensity``, ``i``,
+#   ``reflectivity``; 0 when none), the time (the first of ``offset_time``, ``time``, ``t``,
+#   ``timestamp``) and ``ring`` (else ``line``). Any datatype is cast to float32 as is (no
+#   scaling: a UINT8 intensity stays 0..255).
+# - Size. ``point_step`` > 0. Unorganised (``height == 1``) clouds need ``width * point_step``
+#   bytes; ``row_step`` is not used (publishers get it wrong and it means nothing there).
+#   Organised clouds need ``row_step >= width * point_step`` and ``row_step * (height - 1) +
+#   width * point_step`` bytes (the last row's padding may be missing); rows are read at
+#   ``row_step``, so row padding is skipped. Bytes past the end are ignored.
+# - Non-finite points: a point with a NaN or infinite x, y or z (an organised cloud's "no
+#   return", or an unorganised cloud's) is dropped; ``DecodedCloud.dropped`` counts them.
+# - Per-point time, as float32 seconds relative to the message stamp. Only finite values of the
+#   kept points are judged; a non-finite one makes the field unusable (``point_time`` None).
+#   Units are tried from the coarsest: s, us, ns for float fields, us, ns for integer fields
+#   (whole seconds cannot time a sweep). In each unit the values are read as offsets from the
+#   stamp ("relative") and, for float fields given ``stamp_ns``, as absolute times ("absolute":
+#   value - stamp). A reading fits when every |offset| <= ``TIME_FIT_S`` (1 s: one sweep). The
+#   first unit with a fitting reading wins; when both readings fit in it (only when the stamp
+#   itself is under 1 s, e.g. simulated time) the one with the smaller largest |offset| wins,
+#   relative on a tie. No fitting reading: the field is ignored (``point_time`` None) and
+#   ``time_rule`` says why. Consequences: float 0..0.1 -> s; float 0..1e8 -> ns; integer
+#   0..1e8 (Ouster ``t``) -> ns; integer 0..1e5 -> us; float64 1.7e9 (epoch s, Hesai,
+#   Robosense) or 1.7e18 (epoch ns, Livox) -> absolute. An integer field whose offsets are all
+#   under 1 ms when read as ns is read as us (integer offsets below 1e6 are taken as us).
+# - Ring: ``ring`` (else ``line``) as uint16 when its values are whole numbers in 0..65535, else
+#   None.
+
+TIME_FIELDS = ("offset_time", "time", "t", "timestamp")
+INTENSITY_FIELDS = ("intensity", "i", "reflectivity")
+RING_FIELDS = ("ring", "line")
+TIME_FIT_S = 1.0
+_UNITS = (("s", 1.0), ("us", 1e-6), ("ns", 1e-9))
+
+
+class CloudError(ValueError):
+    """A PointCloud2 payload that cannot be decoded; ``problem`` is one line without the file
+    (the source adds the file, topic and message index)."""
+
+    def __init__(self, problem: str) -> None:
+        super().__init__(problem)
+        self.problem = problem
+
+
+@dataclass(frozen=True)
+class DecodedCloud:
+    points: np.ndarray  # (N, 4) float32 x, y, z, intensity (0 when the cloud has none)
+    point_time: np.ndarray | None  # (N,) float32 s relative to the message stamp
+    ring: np.ndarray | None  # (N,) uint16
+    dropped: int = 0  # points dropped for a non-finite x, y or z
+    time_field: str | None = None  # the field point_time came from (or was ignored from)
+    time_rule: str = ""  # how it was read: "relative s", "absolute ns", "ignored: ..."
+
+
+def _int(value: object, what: str) -> int:
+    if isinstance(value, (bool, np.bool_)):
+        raise CloudError(f"{what} is a boolean, not an integer")
+    try:
+        number = operator.index(value)
+    except TypeError:
+        raise CloudError(f"{what} is not an integer ({type(value).__name__})") from None
+    if number < 0:
+        raise CloudError(f"{what} is negative ({number})")
+    return number
+
+
+def _field_table(fields: Iterable[object], point_step: int) -> dict[str, PointField]:
+    """Checks every field; returns the usable ones (count >= 1) by name, first of a name kept."""
+    table: dict[str, PointField] = {}
+    duplicates: set[str] = set()
+    for index, f in enumerate(fields):
+        name = getattr(f, "name", None)
+        if not isinstance(name, str):
+            raise CloudError(f"field {index} has no name")
+        label = f"field '{name}'"
+        offset = _int(getattr(f, "offset", None), f"{label} offset")
+        datatype = _int(getattr(f, "datatype", None), f"{label} datatype")
+        count = _int(getattr(f, "count", None), f"{label} count")
+        if datatype not in DATATYPES:
+            raise CloudError(f"{label} has unknown datatype code {datatype} (known: 1..8, INT8..FLOAT64)")
+        nbytes = DATATYPES[datatype].itemsize * count
+        if offset + nbytes > point_step:
+            raise CloudError(f"{label} (offset {offset}, {count} x {DATATYPE_NAMES[datatype]}) overruns point_step {point_step}")
+        if count == 0:
+            continue
+        if name in table:
+            duplicates.add(name)
+            continue
+        table[name] = PointField(name, offset, datatype, count)
+    for name in ("x", "y", "z", *INTENSITY_FIELDS, *TIME_FIELDS, *RING_FIELDS):
+        if name in duplicates:
+            raise CloudError(f"field '{name}' appears more than once")
+    return table
+
+
+def _first(table: Mapping[str, PointField], names: tuple[str, ...]) -> PointField | None:
+    return next((table[n] for n in names if n in table), None)
+
+
+def _point_time(values: np.ndarray, stamp_ns: int | None) -> tuple[np.ndarray | None, str]:
+    """A time field's values (of the kept points) -> float32 s relative to the stamp; see the rules above."""
+    if values.size == 0:
+        return np.zeros(0, np.float32), "relative s"
+    is_float = values.dtype.kind == "f"
+    if is_float:
+        v = values.astype(np.float64)
+        if not np.all(np.isfinite(v)):
+            return None, "ignored: non-finite values"
+    else:
+        v = values.astype(np.int64)
+    low, high = v.min(), v.max()
+    units = _UNITS if is_float else _UNITS[1:]
+    for unit, scale in units:
+        readings: list[tuple[float, str]] = []
+        relative = max(abs(float(low)), abs(float(high))) * scale
+        if relative <= TIME_FIT_S:
+            readings.append((relative, "relative"))
+        if is_float and stamp_ns is not None:
+            stamp = stamp_ns * 1e-9 / scale if scale != 1e-9 else float(stamp_ns)
+            absolute = max(abs(float(low) - stamp), abs(float(high) - stamp)) * scale
+            if absolute <= TIME_FIT_S:
+                readings.append((absolute, "absolute"))
+        if not readings:
+            continue
+        _, base = min(readings, key=lambda r: (r[0], r[1] != "relative"))
+        if base == "relative":
+            seconds = v * scale if is_float else v.astype(np.float64) * scale
+        elif unit == "ns":
+            seconds = (v - float(stamp_ns)) * 1e-9
+        else:  # absolute s or us: the stamp's whole seconds first, to keep float64 precision
+            sec = stamp_ns // 1_000_000_000
+            seconds = (v * scale - sec) - (stamp_ns - sec * 1_000_000_000) * 1e-9
+        return seconds.astype(np.float32), f"{base} {unit}"
+    span = f"{low:g}..{high:g}"
+    return None, (f"ignored: values {span} are neither offsets within {TIME_FIT_S:g} s of the stamp "
+                  f"(in {', '.join(u for u, _ in units)}) nor absolute times within {TIME_FIT_S:g} s of it")
+
+
+@dataclass(frozen=True)
+class _Plan:
+    used: dict[str, PointField]  # role (x, y, z, intensity, time, ring) -> field
+    buffer: memoryview
+    organised: bool
+    packed: int  # width * point_step
+
+
+def _plan(fields: Iterable[object], point_step: object, row_step: object, width: object, height: object,
+          data: object) -> tuple[_Plan, int, int, int, int]:
+    point_step = _int(point_step, "point_step")
+    width = _int(width, "width")
+    height = _int(height, "height")
+    row_step = _int(row_step, "row_step")
+    if point_step == 0:
+        raise CloudError("point_step is 0")
+    try:
+        fields = list(fields)  # type: ignore[arg-type]
+    except TypeError:
+        raise CloudError("fields is not a list") from None
+    table = _field_table(fields, point_step)
+    missing = [axis for axis in ("x", "y", "z") if axis not in table]
+    if missing:
+        raise CloudError(f"no {', '.join(missing)} field{'s' if len(missing) > 1 else ''} "
+                         f"(fields: {', '.join(table) or 'none'})")
+    used = {"x": table["x"], "y": table["y"], "z": table["z"]}
+    for role, names in (("intensity", INTENSITY_FIELDS), ("time", TIME_FIELDS), ("ring", RING_FIELDS)):
+        f = _first(table, names)
+        if f is not None:
+            used[role] = f
+    for role, f in used.items():
+        if f.count != 1:
+            raise CloudError(f"field '{f.name}' ({role}) has count {f.count}: it must be a single value")
+
+    try:
+        buffer = memoryview(data).cast("B")  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise CloudError(f"data is not a contiguous byte buffer ({type(data).__name__})") from None
+    organised = height > 1
+    packed = width * point_step
+    if organised and row_step < packed:
+        raise CloudError(f"row_step {row_step} is smaller than width {width} x point_step {point_step}")
+    needed = 0 if width == 0 or height == 0 else (row_step * (height - 1) + packed if organised else packed)
+    if len(buffer) < needed:
+        declared = f"{height} rows of row_step {row_step}" if organised else f"{width} points of point_step {point_step}"
+        raise CloudError(f"data is {len(buffer)} bytes, shorter than the {needed} declared ({declared})")
+    return _Plan(used, buffer, organised, packed), point_step, row_step, width, height
+
+
+def check(
+    fields: Iterable[object],
+    point_step: int,
+    row_step: int,
+    width: int,
+    height: int,
+    is_bigendian: bool,
+    data: bytes | bytearray | memoryview | np.ndarray,
+) -> None:
+    """The checks of ``decode`` (fields, sizes) without reading a point: cheap, for an index pass."""
+    _plan(fields, point_step, row_step, width, height, data)
+
+
+def decode(
+    fields: Iterable[object],
+    point_step: int,
+    row_step: int,
+    width: int,
+    height: int,
+    is_bigendian: bool,
+    data: bytes | bytearray | memoryview | np.ndarray,
+    *,
+    stamp_ns: int | None = None,
+) -> DecodedCloud:
+    """One PointCloud2 payload -> ``DecodedCloud`` (see the rules above). ``fields`` are
+    ``PointField`` or anything with name, offset, datatype and count (a ROS message's fields);
+    ``stamp_ns`` (the header stamp) lets absolute per-point times be made relative.
+
+    Raises ``CloudError`` for anything malformed; never reads past ``data``."""
+    plan, point_step, row_step, width, height = _plan(fields, point_step, row_step, width, height, data)
+    used, buffer, organised, packed = plan.used, plan.buffer, plan.organised, plan.packed
+    roles = list(used)
+    try:
+        dtype = structured_dtype([PointField(role, f.offset, f.datatype, 1) for role, f in used.items()], point_step, bool(is_bigendian))
+    except ValueError as err:  # not reached after _plan's checks; kept so decode raises CloudError only
+        raise CloudError(str(err)) from None
+    n = width * height
+    if n == 0:
+        view = np.zeros(0, dtype=dtype)
+    elif not organised or row_step == packed:
+        view = np.frombuffer(buffer, dtype=dtype, count=n)
+    else:
+        view = np.ndarray((height, width), dtype=dtype, buffer=buffer, strides=(row_step, point_step))
+
+    def column(role: str) -> np.ndarray:
+        return view[role].reshape(-1)
+
+    with np.errstate(over="ignore", invalid="ignore"):  # float64 beyond float32's range -> inf, then dropped
+        xyz = [column(axis).astype(np.float32, copy=False) for axis in ("x", "y", "z")]
+        intensity = column("intensity").astype(np.float32, copy=False) if "intensity" in roles else None
+    keep = None
+    if any(view.dtype[axis].kind == "f" for axis in ("x", "y", "z")):
+        finite = np.isfinite(xyz[0]) & np.isfinite(xyz[1]) & np.isfinite(xyz[2])
+        if not finite.all():
+            keep = finite
+    points = np.empty((n if keep is None else int(keep.sum()), 4), dtype=np.float32)
+    for k, values in enumerate([*xyz, intensity]):
+        if values is None:
+            points[:, k] = 0.0
+        else:
+            points[:, k] = values if keep is None else values[keep]
+
+    def kept(role: str) -> np.ndarray:
+        values = column(role)
+        return values if keep is None else values[keep]
+
+    point_time, time_field, time_rule = None, None, ""
+    if "time" in roles:
+        time_field = used["time"].name
+        point_time, time_rule = _point_time(kept("time"), stamp_ns)
+
+    ring = None
+    if "ring" in roles:
+        values = kept("ring")
+        if values.dtype.kind in "iu":
+            if values.size == 0 or (values.min() >= 0 and values.max() <= 65535):
+                ring = values.astype(np.uint16)
+        elif values.dtype.kind == "f" and np.all(np.isfinite(values)):
+            if values.size == 0 or (values.min() >= 0 and values.max() <= 65535 and np.all(values == np.round(values))):
+                ring = values.astype(np.uint16)
+
+    return DecodedCloud(
+        points=points,
+        point_time=point_time,
+        ring=ring,
+        dropped=0 if keep is None else int(n - points.shape[0]),
+        time_field=time_field,
+        time_rule=time_rule,
     )

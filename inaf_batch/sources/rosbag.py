@@ -1,0 +1,712 @@
+"""ROS logs as sources: a bare ``.mcap``, ROS 1 ``.bag`` files (one, a list, or a folder of them:
+several bags of one drive are merged by time) and a ROS 2 bag folder (``metadata.yaml`` with
+sqlite3 or mcap storage). Same interface as ``KittiSource``.
+
+Who reads what:
+
+- ``.mcap`` (``McapSource``): the ``mcap`` library reads the records (chunk CRCs checked; an
+  unindexed file is scanned), rosbags' typestore deserialises the payloads from the file's own
+  schemas: message encoding ``cdr`` (``ros2msg``/``ros2idl`` schemas, profile "ros2") and
+  ``ros1`` (``ros1msg`` schemas, profile "ros1"). rosbags' ``AnyReader`` is not used here: it
+  refuses any profile but "ros2".
+- ROS 1 bags (``Bag1Source``) and ROS 2 bag folders (``Bag2Source``): rosbags' ``AnyReader``
+  (ROS 2 bags without embedded definitions fall back to the ROS 2 Humble types).
+
+Rules:
+
+- Topic: the ``sensor_msgs/PointCloud2`` topic when there is one; with several, ``topic`` must
+  name one (the error lists them). A named topic may omit the leading '/'.
+- Stamps: each cloud's header stamp; when every cloud's header stamp is zero, the log time. A
+  log where only some are zero is an error. Frames are numbered 0..N-1 in stamp order (ties in log
+  order); ``frames`` selects among them as in ``KittiSource``.
+- Ground truth (see ``ground_truth``): ``gt_topic`` names a PoseStamped, Odometry or TFMessage
+  topic; "" or "none" means no ground truth. Unnamed, it is guessed: the one PoseStamped or
+  Odometry topic; when there is none, the one TFMessage topic (``/tf_static`` aside) carrying
+  transforms to the cloud's frame; no candidate -> no ground truth; several -> an error listing
+  them. The ground truth is the pose of the cloud's frame: ``sensor_to_gt`` is the identity and
+  ``gt_frame`` the samples' parent frame ("world" when empty). It is interpolated to the scan
+  stamps (linear + SLERP); a selected scan outside the ground truth's time span is an error that
+  names the topic, the span and the ``--frames`` range that lies inside it (nothing is dropped
+  or extrapolated behind the user's back).
+- Streaming: the first pass (``stamps``, ``gt_poses``, ``validate``) reads every message of the
+  cloud and ground-truth topics but decodes no points (each cloud's layout and size are checked,
+  so a malformed cloud fails ``validate()``); ``scans()`` reads the log again and decodes one
+  cloud at a time. A cloud logged out of stamp order is held (raw) until its turn.
+- Non-finite points are dropped by the decoder; ``dropped_nonfinite`` counts them (for the last
+  ``scans()`` pass) and ``time_rules`` counts how each cloud's per-point time was read.
+- Errors: every failure of the readers (corrupt, truncated, random bytes, unknown encoding) and
+  of the decoder becomes an ``InputError`` naming the file (and the topic and the message index
+  in log order where there is one)."""
+
+from __future__ import annotations
+
+import hashlib
+from collections import Counter
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import closing, contextmanager
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from inaf_batch.errors import InafError, InputError
+from inaf_batch.sources.base import FrameSelection, Scan
+from inaf_batch.sources.ground_truth import GT_TYPES, POSE_TYPES, TF_TYPES, PoseError, PoseTrack, Sample, samples_from_message, stamp_ns, strip_frame
+from inaf_batch.sources.pointcloud2 import CloudError, check, decode
+
+POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+SUPPORTED_ENCODINGS = ("cdr", "ros1")
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+BAG1_MAGIC = b"#ROSBAG V2.0\n"
+NO_GT = ("", "none")
+
+# tf2_msgs/TFMessage is not in rosbags' ROS 1 Noetic store; this is its ROS 1 definition.
+_TF_MESSAGE_ROS1 = "geometry_msgs/TransformStamped[] transforms\n"
+
+
+def normalise_msgtype(name: str) -> str:
+    """'pkg/Name' (ROS 1, ros1msg schemas) and 'pkg/msg/Name' -> 'pkg/msg/Name'."""
+    parts = name.split("/")
+    return f"{parts[0]}/msg/{parts[1]}" if len(parts) == 2 else name
+
+
+def _one_line(err: BaseException) -> str:
+    text = " ".join(str(err).split()) or type(err).__name__
+    return text if len(text) <= 200 else text[:197] + "..."
+
+
+@contextmanager
+def _rephrased(path: object, what: str) -> Iterator[None]:
+    """Any exception of a third-party reader -> InputError(path, f"{what}: {reason}")."""
+    try:
+        yield
+    except InafError:
+        raise
+    except MemoryError:
+        raise InputError(path, f"{what}: a record is too large to load (corrupt length?)") from None
+    except Exception as err:  # noqa: BLE001 - mcap/rosbags raise anything on a corrupt file
+        raise InputError(path, f"{what}: {_one_line(err)}") from None
+
+
+# --- The logs: topics and raw messages ---------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TopicInfo:
+    name: str
+    msgtype: str | None  # normalised 'pkg/msg/Name'; None when the topic's connections disagree
+    count: int | None  # messages, when the log's index says
+    encoding: str  # message encoding: cdr, ros1, ...
+
+
+@dataclass(frozen=True)
+class RawMessage:
+    topic: str
+    log_ns: int
+    file: Path
+    deserialize: Callable[[], Any]  # -> the message object (attributes as in the .msg)
+
+
+def _ros1_default_store() -> Any:
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.ROS1_NOETIC)
+    if "tf2_msgs/msg/TFMessage" not in store.types:
+        store.register(get_types_from_msg(_TF_MESSAGE_ROS1, "tf2_msgs/msg/TFMessage"))
+    return store
+
+
+def _ros2_default_store() -> Any:
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_HUMBLE)
+
+
+class _McapLog:
+    """A bare MCAP file through the ``mcap`` library; payloads through rosbags' typestores."""
+
+    kind = "MCAP"
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.files = [path]
+        if not path.is_file():
+            raise InputError(path, "no such file" if not path.exists() else "not a file")
+        self.size = path.stat().st_size
+        if self.size == 0:
+            raise InputError(path, "empty file (0 bytes), not an MCAP")
+        self._stores: dict[int, Any] = {}
+        with open(path, "rb") as stream:
+            head = stream.read(len(MCAP_MAGIC))
+            stream.seek(max(0, self.size - len(MCAP_MAGIC)))
+            tail = stream.read()
+        if head != MCAP_MAGIC:
+            raise InputError(path, "not an MCAP file (it does not start with the MCAP magic bytes)")
+        if tail != MCAP_MAGIC or self.size < 2 * len(MCAP_MAGIC) + 1:
+            raise InputError(path, "truncated MCAP (no footer: the recording did not finish, or the file was cut; "
+                                   "`mcap recover` may rescue the messages before the cut)")
+        with _rephrased(path, "corrupt MCAP"):
+            with open(path, "rb") as stream:
+                reader = self._reader(stream)
+                self.profile = reader.get_header().profile
+                summary = reader.get_summary()
+                if summary is None:  # unindexed: one scan of the records
+                    schemas, channels, counts = self._scan(stream)
+                else:
+                    schemas, channels = dict(summary.schemas), dict(summary.channels)
+                    counts = dict(summary.statistics.channel_message_counts) if summary.statistics else None
+        self.schemas, self.channels = schemas, channels
+        self.topics = self._topics(counts)
+
+    def _reader(self, stream: Any) -> Any:
+        from mcap.reader import SeekingReader
+
+        return SeekingReader(stream, validate_crcs=True, record_size_limit=self.size)
+
+    def _scan(self, stream: Any) -> tuple[dict, dict, dict]:
+        from mcap.records import Channel, Message, Schema
+        from mcap.stream_reader import StreamReader
+
+        stream.seek(0)
+        schemas, channels, counts = {}, {}, Counter()
+        for record in StreamReader(stream, validate_crcs=True, record_size_limit=self.size).records:
+            if isinstance(record, Schema):
+                schemas[record.id] = record
+            elif isinstance(record, Channel):
+                channels[record.id] = record
+            elif isinstance(record, Message):
+                counts[record.channel_id] += 1
+        return schemas, channels, dict(counts)
+
+    def _topics(self, counts: dict[int, int] | None) -> dict[str, TopicInfo]:
+        by_topic: dict[str, list] = {}
+        for channel in self.channels.values():
+            by_topic.setdefault(channel.topic, []).append(channel)
+        topics = {}
+        for name, channels in sorted(by_topic.items()):
+            types = {normalise_msgtype(self.schemas[c.schema_id].name) if c.schema_id in self.schemas else "" for c in channels}
+            encodings = {c.message_encoding for c in channels}
+            count = None if counts is None else sum(counts.get(c.id, 0) for c in channels)
+            msgtype = types.pop() if len(types) == 1 else None
+            topics[name] = TopicInfo(name, msgtype or None, count, encodings.pop() if len(encodings) == 1 else "mixed")
+        return topics
+
+    def _store(self, channel: Any, schema: Any) -> Any:
+        key = channel.schema_id
+        if key in self._stores:
+            return self._stores[key]
+        from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
+
+        if schema is None or not schema.data or schema.encoding == "":
+            store = _ros1_default_store() if channel.message_encoding == "ros1" else _ros2_default_store()
+        else:
+            text = schema.data.decode()
+            store = get_typestore(Stores.EMPTY)
+            if schema.encoding in ("ros2msg", "ros1msg"):
+                store.register(get_types_from_msg(text, normalise_msgtype(schema.name)))
+            elif schema.encoding in ("ros2idl", "omgidl"):
+                sep = "=" * 80 + "\n"
+                parts = [p.split("\n", 1)[1] for p in text.split(sep)[1:]] if text.startswith(f"{sep}IDL: ") else [text]
+                for idl in parts:
+                    store.register(get_types_from_idl(idl))
+            else:
+                raise ValueError(f"unknown schema encoding '{schema.encoding}'")
+        self._stores[key] = store
+        return store
+
+    def _deserializer(self, schema: Any, channel: Any, data: bytes) -> Callable[[], Any]:
+        def run() -> Any:
+            encoding = channel.message_encoding
+            if encoding not in SUPPORTED_ENCODINGS:
+                raise ValueError(f"unknown message encoding '{encoding}' (readable: {', '.join(SUPPORTED_ENCODINGS)})")
+            if schema is None:
+                raise ValueError("the channel has no schema")
+            store = self._store(channel, schema)
+            typename = normalise_msgtype(schema.name)
+            return store.deserialize_ros1(data, typename) if encoding == "ros1" else store.deserialize_cdr(data, typename)
+
+        return run
+
+    def messages(self, topics: Sequence[str]) -> Iterator[RawMessage]:
+        if not topics:
+            return
+        with _rephrased(self.path, "corrupt or truncated MCAP"):
+            stream = open(self.path, "rb")
+        try:
+            with _rephrased(self.path, "corrupt or truncated MCAP"):
+                records = self._reader(stream).iter_messages(topics=list(topics), log_time_order=True)
+            while True:
+                with _rephrased(self.path, "corrupt or truncated MCAP"):
+                    try:
+                        schema, channel, message = next(records)
+                    except StopIteration:
+                        return
+                yield RawMessage(channel.topic, message.log_time, self.path, self._deserializer(schema, channel, message.data))
+        finally:
+            stream.close()
+
+
+class _RosbagsLog:
+    """ROS 1 bags (one or several) or one ROS 2 bag folder, through rosbags' AnyReader."""
+
+    def __init__(self, paths: list[Path], kind: str, label: Path, files: list[Path]) -> None:
+        self.paths = paths
+        self.kind = kind
+        self.path = label
+        self.files = files  # what the fingerprint covers
+        with self._open() as reader:
+            self.topics = self._topics(reader)
+
+    @contextmanager
+    def _open(self) -> Iterator[Any]:
+        from rosbags.highlevel import AnyReader
+
+        with _rephrased(self.path, f"cannot read this {self.kind} (corrupt or truncated?)"):
+            reader = AnyReader(self.paths, default_typestore=None if self.kind.startswith("ROS 1") else _ros2_default_store())
+            reader.open()
+        try:
+            yield reader
+        finally:
+            try:
+                reader.close()
+            except Exception:  # noqa: BLE001 - closing a broken reader must not hide the real error
+                pass
+
+    def _topics(self, reader: Any) -> dict[str, TopicInfo]:
+        topics = {}
+        for name, info in sorted(reader.topics.items()):
+            encodings = {getattr(c.ext, "serialization_format", "ros1") for c in info.connections}
+            msgtype = normalise_msgtype(info.msgtype) if info.msgtype else None
+            topics[name] = TopicInfo(name, msgtype, info.msgcount, encodings.pop() if len(encodings) == 1 else "mixed")
+        return topics
+
+    def messages(self, topics: Sequence[str]) -> Iterator[RawMessage]:
+        with self._open() as reader:
+            connections = [c for c in reader.connections if c.topic in topics]
+            if not connections:
+                return
+            with _rephrased(self.path, f"corrupt or truncated {self.kind}"):
+                records = reader.messages(connections=connections)
+            while True:
+                with _rephrased(self.path, f"corrupt or truncated {self.kind}"):
+                    try:
+                        connection, log_ns, raw = next(records)
+                    except StopIteration:
+                        return
+                file = Path(getattr(connection.owner, "path", self.path))
+                yield RawMessage(connection.topic, log_ns, file, self._deserializer(reader, connection, raw))
+
+    @staticmethod
+    def _deserializer(reader: Any, connection: Any, raw: bytes) -> Callable[[], Any]:
+        def run() -> Any:
+            encoding = getattr(connection.ext, "serialization_format", "ros1")
+            if encoding not in SUPPORTED_ENCODINGS:
+                raise ValueError(f"unknown message encoding '{encoding}' (readable: {', '.join(SUPPORTED_ENCODINGS)})")
+            return reader.deserialize(raw, connection.msgtype)
+
+        return run
+
+
+# --- The source ---------------------------------------------------------------------------------
+
+
+@dataclass
+class _Index:
+    stamps_ns: np.ndarray  # (N,) int64, by frame (stamp order)
+    rank: np.ndarray  # (N,) frame number of the k-th cloud in log order
+    stamp_source: str  # "header" or "log time"
+    frame_id: str
+    track: PoseTrack | None
+    gt_topic: str | None
+
+
+def _ranges(frames: Sequence[int]) -> str:
+    out, start, prev = [], None, None
+    for f in frames:
+        if start is None:
+            start = prev = f
+        elif f == prev + 1:
+            prev = f
+        else:
+            out.append(f"{start}" if start == prev else f"{start}-{prev}")
+            start = prev = f
+    if start is not None:
+        out.append(f"{start}" if start == prev else f"{start}-{prev}")
+    return ", ".join(out[:4]) + (", ..." if len(out) > 4 else "")
+
+
+@dataclass
+class _TopicChoice:
+    cloud: str
+    gt: str | None  # a named or guessed pose topic, or None (guess among TF topics, or none)
+    tf_candidates: list[str] = field(default_factory=list)
+
+
+class RosSource:
+    """A PointCloud2 topic of a ROS log, with optional ground truth; see the module's rules."""
+
+    format = "ros"
+    gt_guessed = False
+
+    def __init__(self, log: _McapLog | _RosbagsLog, topic: str | None = None, gt_topic: str | None = None,
+                 frames: FrameSelection = FrameSelection()) -> None:
+        self.log = log
+        self.selection = frames
+        self.gt_request = gt_topic
+        self.dropped_nonfinite = 0
+        self.time_rules: Counter[str] = Counter()
+        self._choice = self._choose_topics(topic, gt_topic)
+
+    # -- topics --
+
+    def _describe(self, names: Sequence[str]) -> str:
+        topics = self.log.topics
+
+        def one(n: str) -> str:
+            info = topics[n]
+            count = "" if info.count is None else f", {info.count} messages"
+            return f"{n} ({info.msgtype or 'unknown type'}{count})"
+
+        return "; ".join(one(n) for n in names) or "none"
+
+    def _match(self, name: str) -> str | None:
+        topics = self.log.topics
+        if name in topics:
+            return name
+        if not name.startswith("/") and f"/{name}" in topics:
+            return f"/{name}"
+        return None
+
+    def _choose_topics(self, topic: str | None, gt_topic: str | None) -> _TopicChoice:
+        log, topics = self.log, self.log.topics
+        if not topics or all(t.count == 0 for t in topics.values()):
+            raise InputError(log.path, f"empty {log.kind}: no messages" if topics else f"empty {log.kind}: no topics, no messages")
+        clouds = [n for n, t in topics.items() if t.msgtype == POINTCLOUD2]
+        listing = f"PointCloud2 topics: {', '.join(clouds) or 'none'}"
+        if topic is not None:
+            name = self._match(topic)
+            if name is None:
+                raise InputError(log.path, f"no topic '{topic}' ({listing})")
+            if topics[name].msgtype != POINTCLOUD2:
+                raise InputError(log.path, f"topic {name} is {topics[name].msgtype or 'of unknown type'}, not {POINTCLOUD2} ({listing})")
+        elif not clouds:
+            raise InputError(log.path, f"no {POINTCLOUD2} topic (topics: {self._describe(list(topics))})")
+        elif len(clouds) > 1:
+            raise InputError(log.path, f"several PointCloud2 topics: {self._describe(clouds)}; choose one with --topic")
+        else:
+            name = clouds[0]
+        info = topics[name]
+        if info.encoding not in SUPPORTED_ENCODINGS:
+            raise InputError(log.path, f"topic {name}: unknown message encoding '{info.encoding}' (readable: {', '.join(SUPPORTED_ENCODINGS)})")
+        if info.count == 0:
+            raise InputError(log.path, f"topic {name} has no messages")
+
+        gt_candidates = [n for n, t in topics.items() if t.msgtype in GT_TYPES and t.count != 0]
+        if gt_topic is not None:
+            if gt_topic.strip().lower() in NO_GT:
+                return _TopicChoice(name, None)
+            gt = self._match(gt_topic)
+            if gt is None or topics[gt].msgtype not in GT_TYPES:
+                what = f"no topic '{gt_topic}'" if gt is None else f"topic {gt} is {topics[gt].msgtype or 'of unknown type'}"
+                raise InputError(log.path, f"{what}, not a ground-truth topic ({', '.join(GT_TYPES)}; candidates: {self._describe(gt_candidates)})")
+            if topics[gt].encoding not in SUPPORTED_ENCODINGS:
+                raise InputError(log.path, f"topic {gt}: unknown message encoding '{topics[gt].encoding}'")
+            return _TopicChoice(name, gt, [gt] if topics[gt].msgtype in TF_TYPES else [])
+        poses = [n for n in gt_candidates if topics[n].msgtype in POSE_TYPES and topics[n].encoding in SUPPORTED_ENCODINGS]
+        if len(poses) > 1:
+            raise InputError(log.path, f"several ground-truth topics: {self._describe(poses)}; choose one with --gt-topic (or --gt-topic none)")
+        self.gt_guessed = True
+        if poses:
+            return _TopicChoice(name, poses[0])
+        tfs = [n for n in gt_candidates if topics[n].msgtype in TF_TYPES and "tf_static" not in n and topics[n].encoding in SUPPORTED_ENCODINGS]
+        return _TopicChoice(name, None, tfs)
+
+    @property
+    def topic(self) -> str:
+        return self._choice.cloud
+
+    @property
+    def gt_topic(self) -> str | None:
+        return self._index.gt_topic
+
+    # -- the index pass --
+
+    def _deserialize(self, raw: RawMessage, k: int) -> Any:
+        with _rephrased(raw.file, f"{raw.topic} message {k}: cannot be decoded"):
+            return raw.deserialize()
+
+    def _first_frame_id(self) -> str:
+        messages = self.log.messages([self.topic])
+        try:  # deserialised before the reader closes (rosbags' typestore goes with it)
+            raw = next(messages, None)
+            if raw is None:
+                raise InputError(self.log.path, f"topic {self.topic} has no messages")
+            header = self._deserialize(raw, 0).header
+        finally:
+            messages.close()
+        return strip_frame(header.frame_id)
+
+    @cached_property
+    def _index(self) -> _Index:
+        cloud, choice, topics = self.topic, self._choice, self.log.topics
+        gt_topics = [choice.gt] if choice.gt is not None else list(choice.tf_candidates)
+        child = self._first_frame_id() if any(topics[t].msgtype in TF_TYPES for t in gt_topics) else None
+        stamps: list[int] = []
+        logs: list[int] = []
+        frame_id = child
+        samples: dict[str, list[Sample]] = {t: [] for t in gt_topics}
+        counts: Counter[str] = Counter()
+        with closing(self.log.messages([cloud, *gt_topics])) as messages:
+            for raw in messages:
+                k = counts[raw.topic]
+                counts[raw.topic] += 1
+                msg = self._deserialize(raw, k)
+                if raw.topic == cloud:
+                    try:
+                        check(msg.fields, msg.point_step, msg.row_step, msg.width, msg.height, msg.is_bigendian, msg.data)
+                        stamps.append(stamp_ns(msg.header))
+                    except CloudError as err:
+                        raise InputError(raw.file, f"{cloud} message {k}: {err.problem}") from None
+                    except (AttributeError, TypeError) as err:
+                        raise InputError(raw.file, f"{cloud} message {k}: not a PointCloud2 ({_one_line(err)})") from None
+                    logs.append(raw.log_ns)
+                    if frame_id is None:
+                        frame_id = strip_frame(msg.header.frame_id)
+                else:
+                    try:
+                        samples[raw.topic].extend(samples_from_message(topics[raw.topic].msgtype or "", msg, raw.log_ns, child))
+                    except (AttributeError, TypeError, ValueError) as err:
+                        raise InputError(raw.file, f"{raw.topic} message {k}: not a usable pose ({_one_line(err)})") from None
+        if not stamps:
+            raise InputError(self.log.path, f"topic {cloud} has no messages")
+
+        header = np.asarray(stamps, dtype=np.int64)
+        zero = header == 0
+        if zero.all():
+            all_stamps, source = np.asarray(logs, dtype=np.int64), "log time"
+        elif zero.any():
+            first = int(np.flatnonzero(zero)[0])
+            raise InputError(self.log.path, f"{cloud}: {int(zero.sum())} of {len(header)} clouds have a zero header stamp (first: message {first})")
+        else:
+            all_stamps, source = header, "header"
+        order = np.argsort(all_stamps, kind="stable")  # frame f is the order[f]-th cloud in log order
+        rank = np.empty(len(order), dtype=np.int64)
+        rank[order] = np.arange(len(order))
+
+        track, gt_topic = None, None
+        if choice.gt is not None:
+            gt_topic = choice.gt
+            if not samples[gt_topic]:
+                what = f"no transform to the clouds' frame '{child}'" if topics[gt_topic].msgtype in TF_TYPES else "no messages"
+                raise InputError(self.log.path, f"ground-truth topic {gt_topic} has {what}")
+        else:
+            found = [t for t in choice.tf_candidates if samples[t]]
+            if len(found) > 1:
+                raise InputError(self.log.path, f"several ground-truth topics carry transforms to '{child}': {', '.join(found)}; "
+                                                "choose one with --gt-topic (or --gt-topic none)")
+            gt_topic = found[0] if found else None
+        if gt_topic is not None:
+            try:
+                track = PoseTrack.from_samples(gt_topic, samples[gt_topic])
+            except PoseError as err:
+                raise InputError(self.log.path, f"ground-truth topic {gt_topic}: {err}") from None
+        return _Index(all_stamps[order], rank, source, frame_id or "", track, gt_topic)
+
+    # -- the Source interface --
+
+    @cached_property
+    def _selected(self) -> range:
+        frames = self.selection.indices(len(self._index.stamps_ns))
+        if len(frames) == 0:
+            raise InputError(self.log.path, f"--frames {self.selection} selects no scan of {len(self._index.stamps_ns)} on {self.topic}")
+        return frames
+
+    @property
+    def name(self) -> str:
+        return f"{self.format}-{Path(self.log.path).stem}"
+
+    @property
+    def frame_ids(self) -> np.ndarray:
+        return np.asarray(list(self._selected), dtype=np.int32)
+
+    @property
+    def stamps_ns(self) -> np.ndarray:
+        return self._index.stamps_ns[self._selected.start : self._selected.stop]
+
+    @cached_property
+    def stamps(self) -> np.ndarray:
+        return self.stamps_ns.astype(np.float64) / 1e9
+
+    @property
+    def stamp_source(self) -> str:
+        return self._index.stamp_source
+
+    @property
+    def frame_id(self) -> str:
+        return self._index.frame_id
+
+    @property
+    def sensor_to_gt(self) -> np.ndarray:
+        return np.eye(4)
+
+    @property
+    def gt_frame(self) -> str:
+        track = self._index.track
+        return "world" if track is None else track.frame
+
+    @cached_property
+    def gt_poses(self) -> np.ndarray | None:
+        track = self._index.track
+        if track is None:
+            return None
+        stamps = self.stamps_ns
+        inside = track.covers(stamps)
+        if not inside.all():
+            low, high = track.span_ns
+            outside = [int(f) for f in self.frame_ids[~inside]]
+            everywhere = np.flatnonzero(track.covers(self._index.stamps_ns))
+            hint = (f"frames {everywhere[0]}:{everywhere[-1] + 1} lie inside it (--frames {everywhere[0]}:{everywhere[-1] + 1})"
+                    if everywhere.size else "no scan lies inside it")
+            raise InputError(self.log.path, f"ground truth {track.topic} spans {low / 1e9:.6f}..{high / 1e9:.6f} s but "
+                                            f"{len(outside)} selected scans lie outside it (frames {_ranges(outside)}); {hint}")
+        return track.interpolate(stamps)
+
+    def validate(self) -> None:
+        """One pass over the log now (stamps, cloud layouts, ground truth), so a bad message fails
+        before any scan is processed."""
+        _ = self.stamps, self.gt_poses
+
+    def fingerprint(self) -> str:
+        """Names, sizes and modification times of the log's files, the topic, the ground-truth
+        request and the selection."""
+        digest = hashlib.sha256(f"{self.format}|{self.topic}|{self.gt_request}|{self.selection}".encode())
+        for path in self.log.files:
+            if path.is_file():
+                stat = path.stat()
+                digest.update(f"{path.name}|{stat.st_size}|{stat.st_mtime_ns}\n".encode())
+        return digest.hexdigest()
+
+    def scans(self) -> Iterator[Scan]:
+        index, selected = self._index, self._selected
+        wanted = np.zeros(len(index.rank), dtype=bool)
+        wanted[selected.start : selected.stop] = True
+        self.dropped_nonfinite = 0
+        self.time_rules = Counter()
+        pending: dict[int, tuple[int, RawMessage]] = {}
+        next_frame = selected.start
+        with closing(self.log.messages([self.topic])) as messages:
+            for k, raw in enumerate(messages):
+                if k >= len(index.rank):
+                    raise InputError(raw.file, f"{self.topic}: more messages than in the first pass (did the file change?)")
+                frame = int(index.rank[k])
+                if not wanted[frame]:
+                    continue
+                pending[frame] = (k, raw)  # raw, until its turn (clouds logged out of stamp order)
+                while next_frame in pending:
+                    yield self._scan(next_frame, *pending.pop(next_frame))
+                    next_frame += 1
+                if next_frame >= selected.stop:
+                    return
+        raise InputError(self.log.path, f"{self.topic}: fewer messages than in the first pass (did the file change?)")
+
+    def _scan(self, frame: int, k: int, raw: RawMessage) -> Scan:
+        msg = self._deserialize(raw, k)
+        expected = int(self._index.stamps_ns[frame])
+        try:
+            stamp = stamp_ns(msg.header) if self._index.stamp_source == "header" else raw.log_ns
+            if stamp != expected:
+                raise InputError(raw.file, f"{self.topic} message {k}: stamp differs from the first pass (did the file change?)")
+            cloud = decode(msg.fields, msg.point_step, msg.row_step, msg.width, msg.height, msg.is_bigendian, msg.data, stamp_ns=stamp)
+        except CloudError as err:
+            raise InputError(raw.file, f"{self.topic} message {k}: {err.problem}") from None
+        except (AttributeError, TypeError) as err:
+            raise InputError(raw.file, f"{self.topic} message {k}: not a PointCloud2 ({_one_line(err)})") from None
+        self.dropped_nonfinite += cloud.dropped
+        if cloud.time_field is not None:
+            self.time_rules[f"{cloud.time_field}: {cloud.time_rule}"] += 1
+        return Scan(frame=frame, stamp=expected / 1e9, points=cloud.points, point_time=cloud.point_time)
+
+
+class McapSource(RosSource):
+    """A bare ``.mcap`` file (profile ros2 or ros1)."""
+
+    format = "mcap"
+
+    def __init__(self, path: Path | str, topic: str | None = None, gt_topic: str | None = None,
+                 frames: FrameSelection = FrameSelection()) -> None:
+        super().__init__(_McapLog(Path(path)), topic, gt_topic, frames)
+
+
+
+def bag_files(path: Path | str | Sequence[Path | str]) -> tuple[list[Path], Path]:
+    """ROS 1 bag paths from one .bag, a list of them or a folder of them; and the path to name in
+    errors about the whole log (the file, the folder, or the first of a list)."""
+    if isinstance(path, (str, Path)):
+        path = Path(path)
+        if path.is_dir():
+            bags = sorted(p for p in path.iterdir() if p.suffix == ".bag" and p.is_file())
+            if not bags:
+                raise InputError(path, "no ROS 1 bags (*.bag) in this folder")
+            bag_files(bags)  # the checks of each file
+            return bags, path
+        paths = [path]
+    else:
+        paths = [Path(p) for p in path]
+        if not paths:
+            raise InputError("(no paths)", "no ROS 1 bags given")
+    for p in paths:
+        if not p.exists():
+            raise InputError(p, "no such file")
+        if not p.is_file():
+            raise InputError(p, "not a file")
+        if p.suffix != ".bag":
+            raise InputError(p, "not a ROS 1 bag (*.bag)")
+        if p.stat().st_size == 0:
+            raise InputError(p, "empty file (0 bytes), not a ROS 1 bag")
+        with open(p, "rb") as stream:
+            head = stream.read(len(BAG1_MAGIC))
+        if head != BAG1_MAGIC:
+            if head.startswith(b"#ROSBAG V"):
+                raise InputError(p, f"ROS 1 bag format {head[9:].decode(errors='replace').strip()} is not readable (only 2.0)")
+            raise InputError(p, "not a ROS 1 bag (it does not start with '#ROSBAG V2.0')")
+    if len(set(paths)) != len(paths):
+        raise InputError(paths[0], "the same bag is given twice")
+    return paths, paths[0]
+
+
+class Bag1Source(RosSource):
+    """One ROS 1 ``.bag``, a list of them or a folder of them (one drive, merged by time)."""
+
+    format = "rosbag1"
+
+    def __init__(self, path: Path | str | Sequence[Path | str], topic: str | None = None, gt_topic: str | None = None,
+                 frames: FrameSelection = FrameSelection()) -> None:
+        paths, label = bag_files(path)
+        super().__init__(_RosbagsLog(paths, "ROS 1 bag" if len(paths) == 1 else "ROS 1 bag set", label, paths), topic, gt_topic, frames)
+
+
+class Bag2Source(RosSource):
+    """A ROS 2 bag folder (``metadata.yaml`` plus .db3 or .mcap files)."""
+
+    format = "rosbag2"
+
+    def __init__(self, path: Path | str, topic: str | None = None, gt_topic: str | None = None,
+                 frames: FrameSelection = FrameSelection()) -> None:
+        folder = Path(path)
+        if folder.is_file() and (folder.parent / "metadata.yaml").is_file():  # metadata.yaml or a storage file in the bag
+            folder = folder.parent
+        if not folder.is_dir():
+            raise InputError(folder, "no such folder" if not folder.exists() else "not a ROS 2 bag folder (a folder with metadata.yaml)")
+        if not (folder / "metadata.yaml").is_file():
+            raise InputError(folder, "not a ROS 2 bag folder (no metadata.yaml)")
+        files = sorted(p for p in folder.iterdir() if p.is_file() and not p.name.startswith("."))
+        super().__init__(_RosbagsLog([folder], "ROS 2 bag", folder, files), topic, gt_topic, frames)
+
+    @property
+    def name(self) -> str:
+        return f"rosbag2-{Path(self.log.path).name}"
+
+
+__all__ = ["POINTCLOUD2", "Bag1Source", "Bag2Source", "McapSource", "RosSource", "TopicInfo", "bag_files", "normalise_msgtype"]

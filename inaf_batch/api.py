@@ -18,7 +18,7 @@ from inaf_batch.config import load_pipeline, parse_override
 from inaf_batch.errors import InputError
 from inaf_batch.export import export_run
 from inaf_batch.sources.base import FrameSelection, Source
-from inaf_batch.sources.kitti import KittiSource
+from inaf_batch.sources import detect
 
 DEFAULT_PIPELINE = "icp"
 
@@ -39,14 +39,20 @@ class RunResult:
         return json.loads(path.read_text())
 
 
-def open_source(input_path: str | Path, sequence: str | None = None, frames: str | None = None) -> Source:
-    """The source behind a path (a KITTI root or sequence folder for now), with its small files
-    checked so bad input fails before any work."""
+def open_source(
+    input_path: str | Path | list[str | Path],
+    sequence: str | None = None,
+    frames: str | None = None,
+    topic: str | None = None,
+    gt_topic: str | None = None,
+) -> Source:
+    """The source behind a path (a KITTI root or sequence folder, an .mcap, one or several .bag
+    files, a ROS 2 bag folder), checked so bad input fails before any work."""
     try:
         selection = FrameSelection.parse(frames)
     except ValueError as exc:
         raise InputError("--frames", str(exc)) from None
-    source = KittiSource(input_path, sequence, selection)
+    source = detect.open_source(input_path, sequence=sequence, topic=topic, gt_topic=gt_topic, frames=selection)
     source.validate()
     return source
 
@@ -65,8 +71,10 @@ def plan_run(
     cache_dir: str | Path | None = None,
     overrides: Iterable[str] | Mapping[str, Any] = (),
     frames: str | None = None,
+    topic: str | None = None,
+    gt_topic: str | None = None,
 ) -> tuple[list[dag.PlannedStage], Source, CacheStore, Any]:
-    source = open_source(input_path, sequence, frames)
+    source = open_source(input_path, sequence, frames, topic, gt_topic)
     store = CacheStore(cache_dir if cache_dir is not None else default_cache_dir())
     resolved = load_pipeline(pipeline)
     return dag.plan(resolved, source, store, _overrides(overrides)), source, store, resolved
@@ -81,6 +89,8 @@ def run(
     cache_dir: str | Path | None = None,
     overrides: Iterable[str] | Mapping[str, Any] = (),
     frames: str | None = None,
+    topic: str | None = None,
+    gt_topic: str | None = None,
     only: str | None = None,
     from_stage: str | None = None,
     until: str | None = None,
@@ -90,13 +100,14 @@ def run(
 ) -> RunResult:
     """Plan, compute what the cache lacks, and write the outputs into `out`."""
     planned, source, store, resolved = plan_run(
-        input_path, sequence=sequence, pipeline=pipeline, cache_dir=cache_dir, overrides=overrides, frames=frames
+        input_path, sequence=sequence, pipeline=pipeline, cache_dir=cache_dir, overrides=overrides, frames=frames, topic=topic, gt_topic=gt_topic
     )
     selection = dag.Selection(only=only, from_stage=from_stage, until=until, force=tuple(force))
     records, entries = dag.run(planned, source, store, selection, progress=progress, on_stage=on_stage)
     context = {
         "input": str(input_path),
         "source": source.name,
+        **{key: getattr(source, key) for key in ("topic", "gt_topic") if getattr(source, key, None)},
         "pipeline": resolved.name,
         "frames": int(len(source.frame_ids)),
         "title": f"{source.name} · {resolved.name}",

@@ -83,7 +83,8 @@ def compute(ctx: StageContext) -> None:
             "gt_frame": source.gt_frame if gt_poses is not None else None,
             "sensor_to_gt": np.asarray(source.sensor_to_gt, dtype=np.float64).reshape(-1).tolist(),
             "points": points,
-            "dropped_nonfinite": dropped,
+            # ROS sources drop NaN points while decoding (organised clouds): count those too
+            "dropped_nonfinite": dropped + int(getattr(source, "dropped_nonfinite", 0)),
         }
     )
 

@@ -61,10 +61,21 @@ def _print_record(record: Any) -> None:
     click.echo(f"  {record.name:<9} {state} {record.rows:>6} rows {record.seconds:8.2f} s  {record.key[:12]}", err=True)
 
 
+def print_summary(result: Any) -> None:
+    """Where the outputs are and the headline metrics of a run."""
+    metrics = result.metrics
+    click.echo(f"outputs in {result.out}/")
+    if metrics is not None:
+        segment = "n/a (path < 100 m)" if metrics["t_err_pct"] is None else f"{metrics['t_err_pct']:.3f} % / {metrics['r_err_deg_per_100m']:.4f} deg/100m"
+        click.echo(f"t_err / r_err: {segment}   ATE RMSE: {metrics['ate_rmse_m']:.4f} m   RPE: {metrics['rpe_trans_m']:.4f} m, {metrics['rpe_rot_deg']:.4f} deg   {metrics['frames']} frames, {metrics['path_length_m']:.1f} m, {metrics['fps']} frames/s")
+
+
 def input_options(command: Callable[..., Any]) -> Callable[..., Any]:
     options = [
-        click.option("--input", "input_path", required=True, type=click.Path(path_type=Path), help="KITTI odometry root (with sequences/ and poses/) plus --sequence, or one sequence folder."),
+        click.option("--input", "input_path", required=True, type=click.Path(path_type=Path), help="A KITTI odometry root (with sequences/ and poses/) plus --sequence, one sequence folder, an .mcap file, a ROS 1 .bag (or a folder of them) or a ROS 2 bag folder."),
         click.option("--sequence", help="Sequence of a KITTI root, e.g. 00."),
+        click.option("--topic", help="PointCloud2 topic of a ROS log (needed when it has several)."),
+        click.option("--gt-topic", help="Ground-truth topic of a ROS log: PoseStamped, Odometry or /tf (guessed when unambiguous; 'none' for no ground truth)."),
         click.option("--frames", help="Frames A:B (B exclusive, either side optional), e.g. 0:150."),
         click.option("--pipeline", default="icp", show_default=True, help="Name in pipelines/ or a path to a pipeline TOML file."),
         click.option("--cache-dir", type=click.Path(path_type=Path), help="Cache of stage outputs [default: $INAF_CACHE_DIR or ./.inaf-cache]."),
@@ -78,8 +89,8 @@ def input_options(command: Callable[..., Any]) -> Callable[..., Any]:
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="inaf-batch")
 def main() -> None:
-    """LiDAR SLAM batch processor: a DAG of cached stages from a drive to a trajectory, a map and
-    KITTI-format metrics."""
+    """LiDAR SLAM batch processor: a DAG of cached stages from a drive (KITTI folder, MCAP, ROS 1
+    or ROS 2 bag) to a trajectory and KITTI-format metrics."""
 
 
 @main.command()
@@ -90,13 +101,15 @@ def main() -> None:
 @click.option("--until", help="Stop after this stage.")
 @click.option("--force", multiple=True, help="Recompute this stage even when cached (repeatable).")
 @friendly_errors
-def run(input_path: Path, sequence: str | None, frames: str | None, pipeline: str, cache_dir: Path | None, overrides: tuple[str, ...], out: Path, only: str | None, from_stage: str | None, until: str | None, force: tuple[str, ...]) -> None:
+def run(input_path: Path, sequence: str | None, topic: str | None, gt_topic: str | None, frames: str | None, pipeline: str, cache_dir: Path | None, overrides: tuple[str, ...], out: Path, only: str | None, from_stage: str | None, until: str | None, force: tuple[str, ...]) -> None:
     """Run a pipeline on a drive and write its outputs to --out."""
     from inaf_batch import api
 
     result = api.run(
         input_path,
         sequence=sequence,
+        topic=topic,
+        gt_topic=gt_topic,
         pipeline=pipeline,
         out=out,
         cache_dir=cache_dir,
@@ -109,21 +122,17 @@ def run(input_path: Path, sequence: str | None, frames: str | None, pipeline: st
         progress=tqdm_progress,
         on_stage=_print_record,
     )
-    metrics = result.metrics
-    click.echo(f"outputs in {result.out}/")
-    if metrics is not None:
-        segment = "n/a (path < 100 m)" if metrics["t_err_pct"] is None else f"{metrics['t_err_pct']:.3f} % / {metrics['r_err_deg_per_100m']:.4f} deg/100m"
-        click.echo(f"t_err / r_err: {segment}   ATE RMSE: {metrics['ate_rmse_m']:.4f} m   RPE: {metrics['rpe_trans_m']:.4f} m, {metrics['rpe_rot_deg']:.4f} deg   {metrics['frames']} frames, {metrics['path_length_m']:.1f} m, {metrics['fps']} frames/s")
+    print_summary(result)
 
 
 @main.command()
 @input_options
 @friendly_errors
-def stages(input_path: Path, sequence: str | None, frames: str | None, pipeline: str, cache_dir: Path | None, overrides: tuple[str, ...]) -> None:
+def stages(input_path: Path, sequence: str | None, topic: str | None, gt_topic: str | None, frames: str | None, pipeline: str, cache_dir: Path | None, overrides: tuple[str, ...]) -> None:
     """Show the plan: each stage, its cache key and whether it is cached."""
     from inaf_batch import api
 
-    planned, source, store, resolved = api.plan_run(input_path, sequence=sequence, pipeline=pipeline, cache_dir=cache_dir, overrides=overrides, frames=frames)
+    planned, source, store, resolved = api.plan_run(input_path, sequence=sequence, pipeline=pipeline, cache_dir=cache_dir, overrides=overrides, frames=frames, topic=topic, gt_topic=gt_topic)
     click.echo(f"pipeline {resolved.name} on {source.name} ({len(source.frame_ids)} frames), cache {store.root}")
     for item in planned:
         state = "cached" if item.cached else "to compute"
@@ -193,6 +202,41 @@ def cache_gc(cache_dir: Path | None, older_than: float | None, dry_run: bool, ch
     for path in removed:
         click.echo(f"{'would remove' if dry_run else 'removed'} {path}")
     click.echo(f"{len(removed)} removed" if not dry_run else f"{len(removed)} to remove")
+
+
+@main.command()
+@click.option("--trajectory", default="loop", show_default=True, help="kitti:NN (the real KITTI 00-10 ground-truth motion) or a preset: straight, turns, loop, figure-eight, stop-and-go, corridor.")
+@click.option("--frames", help="Frames A:B of the trajectory (B exclusive); presets default to 1000 frames.")
+@click.option("--format", "fmt", type=click.Choice(["kitti", "mcap", "bag1", "bag2"]), default="kitti", show_default=True, help="KITTI odometry folder, bare MCAP (ROS 2), ROS 1 bag or ROS 2 bag folder.")
+@click.option("--scene", type=click.Choice(["urban", "suburban", "corridor", "highway"]), help="The world around the road [default: highway for kitti:01, corridor for the corridor preset, urban otherwise].")
+@click.option("--seed", type=int, default=0, show_default=True, help="Same seed, same bytes.")
+@click.option("--sequence", help="KITTI sequence number to write (default: NN of kitti:NN, else 00).")
+@click.option("--out", type=click.Path(path_type=Path), required=True, help="KITTI root to add the sequence to, or the folder for the .mcap / .bag / bag folder.")
+@click.option("--overwrite", is_flag=True, help="Replace that sequence, file or bag folder if it exists.")
+@friendly_errors
+def simulate(trajectory: str, frames: str | None, fmt: str, scene: str | None, seed: int, sequence: str | None, out: Path, overwrite: bool) -> None:
+    """Simulate a Velodyne HDL-64E drive through a procedural scene and write it."""
+    from inaf_batch.simulate import simulate as run_simulation
+
+    result = run_simulation(trajectory, out, frames=frames, fmt=fmt, seed=seed, scene=scene, sequence=sequence, overwrite=overwrite, progress=tqdm_progress)
+    click.echo(f"{result.frames} scans in {result.seconds:.1f} s -> {result.path}")
+    hint = f"--input {result.input_path}" + (f" --sequence {result.sequence}" if result.sequence else "")
+    click.echo(f"next: inaf-batch run {hint}")
+
+
+@main.command()
+@click.option("--out", type=click.Path(path_type=Path), default=Path("out/demo"), show_default=True, help="Where the drive and the run's outputs go.")
+@click.option("--frames", type=int, default=300, show_default=True, help="Scans in the demo drive.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--cache-dir", type=click.Path(path_type=Path), help="[default: $INAF_CACHE_DIR or ./.inaf-cache]")
+@friendly_errors
+def demo(out: Path, frames: int, seed: int, cache_dir: Path | None) -> None:
+    """Simulate a short drive that comes back to its start, write it as MCAP, run the pipeline on
+    it and show the metrics."""
+    from inaf_batch.demo import run_demo
+
+    result = run_demo(out, frames=frames, seed=seed, cache_dir=cache_dir, progress=tqdm_progress, on_stage=_print_record, echo=click.echo)
+    print_summary(result)
 
 
 @main.command("eval")

@@ -21,6 +21,7 @@ from inaf_batch.dag import StageRecord
 from inaf_batch.evaluation.report import metrics_markdown, plot_segment_errors, plot_top_view
 from inaf_batch.evaluation.trajectory_io import write_kitti, write_tum
 from inaf_batch.geometry.frames import sensor_to_reference
+from inaf_batch.sim.writers import write_poses_mcap
 from inaf_batch.stages.metrics import ground_truth
 from inaf_batch.stages.tables import fixed_column, poses_column
 
@@ -80,7 +81,7 @@ def export_run(
     if scans is not None and trajectory_stage is not None:
         manifest["trajectory_frame"] = scans.meta.get("gt_frame") or "sensor"
         _export_trajectory(out, scans, entries[trajectory_stage])
-        manifest["outputs"] = ["trajectory_kitti.txt", "trajectory_tum.txt", "trajectory.parquet"]
+        manifest["outputs"] = ["trajectory_kitti.txt", "trajectory_tum.txt", "trajectory.parquet", "result.mcap"]
     metrics_entry = entries.get("metrics")
     if metrics_entry is not None and metrics_entry.meta.get("metrics") is not None:
         metrics = dict(metrics_entry.meta["metrics"])
@@ -111,6 +112,7 @@ def _export_trajectory(out: Path, scans: CacheEntry, trajectory: CacheEntry) -> 
         metadata={b"frame": frame.encode(), b"layout": b"pose: row-major 4x4"},
     )
     _atomic(out / "trajectory.parquet", lambda tmp: pq.write_table(exported, tmp, compression="zstd"))
+    write_poses_mcap(stamps, poses, out / "result.mcap", frame_id=f"inaf_{frame}")
 
 
 def _export_metrics(out: Path, metrics: dict[str, Any], scans: CacheEntry, trajectory: CacheEntry, title: str) -> None:

@@ -43,6 +43,21 @@ def test_run_writes_every_output(run_dir):
     assert metrics["fps"] > 0
 
 
+def test_result_mcap_reads_back_with_rosbags(run_dir):
+    from rosbags.highlevel import AnyReader
+
+    root, out, cache = run_dir
+    assert cli("run", "--input", root, "--sequence", "00", "--out", out, "--cache-dir", cache).returncode == 0
+    kitti = np.loadtxt(out / "trajectory_kitti.txt").reshape(-1, 3, 4)
+    with AnyReader([out / "result.mcap"]) as reader:
+        topics = {c.topic: c.msgtype for c in reader.connections}
+        assert topics == {"/inaf/odometry": "geometry_msgs/msg/PoseStamped", "/tf": "tf2_msgs/msg/TFMessage"}
+        poses = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages() if c.topic == "/inaf/odometry"]
+    assert len(poses) == 5
+    positions = np.array([[p.pose.position.x, p.pose.position.y, p.pose.position.z] for p in poses])
+    assert np.allclose(positions, kitti[:, :, 3], atol=1e-9)
+
+
 def test_stages_shows_plan_and_cache_state(run_dir):
     root, out, cache = run_dir
     before = cli("stages", "--input", root / "sequences" / "00", "--cache-dir", cache)

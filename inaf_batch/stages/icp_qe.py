@@ -8,6 +8,7 @@ import pyarrow as pa
 
 from inaf_batch.dag import Stage, StageContext, register
 from inaf_batch.geometry import dual_quaternion
+from inaf_batch.registration.deskew import deskew
 from inaf_batch.registration.icp import FrameRegistration, IcpConfig, ScanToMapOdometry
 from inaf_batch.schemas import load_schema
 from inaf_batch.stages.streaming import prefetch
@@ -37,7 +38,10 @@ def compute(ctx: StageContext) -> None:
     scans = ctx.inputs["ingest"]
     odometry = ScanToMapOdometry(ctx.config)
     frames, stamps, results = [], [], []
-    for frame, stamp, points in ctx.progress(prefetch(iter_points(scans), depth=2), scans.rows, "icp_qe"):
+    for frame, stamp, points, point_time in ctx.progress(prefetch(iter_points(scans), depth=2), scans.rows, "icp_qe"):
+        if point_time is not None and frames:
+            # the rolling sweep undone with the constant-velocity estimate of this frame's motion
+            points = deskew(points, point_time, odometry.last_delta)
         results.append(odometry.register_frame(points))
         frames.append(frame)
         stamps.append(stamp)

@@ -18,6 +18,7 @@ from inaf_batch.stages.tables import fixed_column, list_column
 @dataclass(frozen=True)
 class IngestConfig:
     row_group_scans: int = 8  # scans per Parquet row group: what a reader holds at once
+    deskew: bool = True  # keep per-point times, so registration undoes the rolling sweep
 
     def __post_init__(self) -> None:
         if self.row_group_scans < 1:
@@ -49,7 +50,9 @@ def _batch(scans: list[Scan], gt: list[np.ndarray | None]) -> pa.Table:
     )
 
 
-def _finite(scan: Scan) -> tuple[Scan, int]:
+def _finite(scan: Scan, keep_time: bool) -> tuple[Scan, int]:
+    if not keep_time and scan.point_time is not None:
+        scan = Scan(scan.frame, scan.stamp, scan.points, None)
     keep = np.isfinite(scan.points).all(axis=1)
     dropped = int(keep.size - keep.sum())
     if not dropped:
@@ -67,7 +70,7 @@ def compute(ctx: StageContext) -> None:
     dropped = points = 0
     total = len(source.frame_ids)
     for index, scan in enumerate(ctx.progress(prefetch(source.scans(), depth=4), total, "ingest")):
-        scan, lost = _finite(scan)
+        scan, lost = _finite(scan, ctx.config.deskew)
         dropped += lost
         points += len(scan.points)
         pending.append(scan)

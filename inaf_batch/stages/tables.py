@@ -43,15 +43,21 @@ def _list_values(batch: pa.RecordBatch, name: str) -> tuple[np.ndarray, np.ndarr
     return offsets, values
 
 
-def iter_points(entry: CacheEntry, with_intensity: bool = False) -> Iterator[tuple[int, float, np.ndarray]]:
-    """(frame, stamp, points) per scan from a scans entry, one row group at a time."""
+def iter_points(entry: CacheEntry, with_intensity: bool = False) -> Iterator[tuple[int, float, np.ndarray, np.ndarray | None]]:
+    """(frame, stamp, points, point_time or None) per scan from a scans entry, a row group at a time."""
     names = ["x", "y", "z", "intensity"] if with_intensity else ["x", "y", "z"]
-    for batch in entry.iter_batches(columns=["frame", "stamp", *names]):
+    for batch in entry.iter_batches(columns=["frame", "stamp", *names, "point_time"]):
         frames = batch.column("frame").to_numpy()
         stamps = batch.column("stamp").to_numpy()
         columns = [_list_values(batch, n) for n in names]
         offsets = columns[0][0]
         stacked = np.stack([values for _, values in columns], axis=1)
         base = offsets[0]
+        times = batch.column("point_time")
+        time_offsets, time_values = _list_values(batch, "point_time") if times.null_count < batch.num_rows else (None, None)
         for row in range(batch.num_rows):
-            yield int(frames[row]), float(stamps[row]), stacked[offsets[row] - base : offsets[row + 1] - base]
+            points = stacked[offsets[row] - base : offsets[row + 1] - base]
+            point_time = None
+            if time_offsets is not None and times[row].is_valid:
+                point_time = time_values[time_offsets[row] - time_offsets[0] : time_offsets[row + 1] - time_offsets[0]]
+            yield int(frames[row]), float(stamps[row]), points, point_time

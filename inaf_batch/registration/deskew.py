@@ -1,0 +1,45 @@
+"""Undoing the rolling sweep: a LiDAR turn takes 0.1 s while the vehicle moves, so each point is in
+the sensor frame of its own capture time. Given the motion over one frame (the constant-velocity
+estimate) and each point's time relative to the scan's stamp, move every point into the sensor
+frame at the stamp."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from inaf_batch.geometry import se3
+
+
+def deskew(points: np.ndarray, point_time: np.ndarray, frame_motion: np.ndarray, period_s: float = 0.1) -> np.ndarray:
+    """(N, 3) points at their capture times -> the sensor frame at the stamp.
+
+    frame_motion is T_{t-1,t}, the sensor's motion over one period. A point taken tau seconds after
+    the stamp was seen from exp(s xi) with s = tau / period and xi = log(frame_motion). All those
+    poses share one rotation axis, so exp(s xi) has a closed form per point: Rodrigues' rotation
+    by s*theta, and the translation s v + a(s) (w x v) + b(s) (w x (w x v)). Exact, no loops."""
+    xyz = np.asarray(points[:, :3], dtype=np.float64)
+    if len(xyz) == 0:
+        return xyz
+    xi = se3.se3_log(frame_motion)
+    omega, v = xi[:3], xi[3:]
+    s = (np.asarray(point_time, dtype=np.float64) / period_s)[:, None]
+    theta = float(np.linalg.norm(omega))
+    if theta < 1e-9:
+        return xyz + s * v
+    axis = omega / theta
+    angle = s * theta
+    cos, sin = np.cos(angle), np.sin(angle)
+    rotated = xyz * cos + _cross(axis, xyz) * sin + (xyz @ axis)[:, None] * axis * (1.0 - cos)
+    w_v = np.cross(omega, v)
+    w_w_v = np.cross(omega, w_v)
+    translation = s * v + ((1.0 - cos) / theta**2) * w_v + ((angle - sin) / theta**3) * w_w_v
+    return rotated + translation
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b_i for one vector a and (N, 3) b, column by column (faster than np.cross here)."""
+    out = np.empty_like(b)
+    out[:, 0] = a[1] * b[:, 2] - a[2] * b[:, 1]
+    out[:, 1] = a[2] * b[:, 0] - a[0] * b[:, 2]
+    out[:, 2] = a[0] * b[:, 1] - a[1] * b[:, 0]
+    return out

@@ -343,3 +343,26 @@ def test_empty_and_tiny_scans_do_not_crash():
     reg = odo.register_frame(np.array([[1.0, 0.0, 0.0]]))  # inside min_range: nothing left
     assert reg.quality == RegistrationQuality.none()
     assert np.array_equal(reg.pose, np.eye(4))
+
+
+# ---------------------------------------------------------------- simulated drive
+def test_simulated_fast_turn_has_no_rotation_jumps():
+    """Regression: the fast turn (~39 deg/s) of simulated KITTI 00, frames
+    195-215.  With the old defaults (degeneracy 5e-3 freezing weakly
+    constrained directions at the constant-velocity prediction, MAD kernel
+    refinement) the full drive had 1.3-2.8 deg per-pair rotation jumps
+    (KISS-ICP: < 0.4 deg); the per-pair rotation error must stay < 0.4 deg."""
+    from inaf_batch.geometry import se3
+    from inaf_batch.sim import DriveConfig, SceneConfig, SimulatedDrive
+
+    drive = SimulatedDrive(
+        DriveConfig(trajectory="kitti:00", frames=(195, 215), seed=1, scene=SceneConfig(kind="urban"))
+    )
+    scans = [s.xyz for s in drive.scans()]
+    regs = run(scans)
+    gt = drive.poses
+    truth = [se3.inverse(a) @ b for a, b in zip(gt[:-1], gt[1:])]
+    dt, dr = motion_errors([r.relative for r in regs[1:]], truth)
+    dt, dr = dt[3:], dr[3:]  # start-up pairs: no velocity prior, tiny map
+    assert dr.max() < 0.4, f"per-pair rotation errors (deg): {np.round(dr, 3)}"
+    assert np.median(dt) < 0.05, f"per-pair translation errors (cm): {np.round(dt * 100, 2)}"

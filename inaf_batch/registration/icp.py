@@ -10,7 +10,8 @@ KISS-ICP's structure with a point-to-plane objective; ``register_frame`` is:
 4. **register** - robust (IRLS) Gauss-Newton point-to-plane ICP of the source
    against the world-frame local map (:mod:`.voxel_map`), correspondences
    within ``correspondence_factor * sigma``, Tukey kernel at
-   ``kernel_scale * sigma``, then refined at the residuals' own (MAD) scale;
+   ``kernel_scale * sigma`` (optionally refined at the residuals' own MAD
+   scale, ``mad_scale``);
 5. **adapt** - ``sigma`` from the deviation between prediction and estimate
    (KISS-ICP's adaptive threshold);
 6. **map** - insert the map points at the estimated pose, crop around it.
@@ -74,18 +75,29 @@ class IcpConfig:
                            this (|(omega, v)|; 0: every iteration).
     degeneracy:            pose directions whose eigenvalue of the weighted
                            J^T J is below this times the summed robust
-                           weights (i.e. constrained by fewer than ~0.5% of
+                           weights (i.e. constrained by fewer than ~0.01% of
                            the correspondences) are not updated: they keep
-                           the constant-velocity prediction.
+                           the constant-velocity prediction.  Only a guard
+                           against truly unconstrained directions: at 5e-3
+                           it froze weakly-but-validly constrained mixed
+                           rotation/translation directions of the mixed-unit
+                           J^T J at the prediction, which is wrong whenever the
+                           motion changes (a turn starting or ending: 1-3 deg
+                           per-pair jumps on simulated KITTI 00/07 and the
+                           loop, t_err 12-41 %).
     kernel:                robust kernel on point-to-plane residuals:
                            "tukey" | "huber" | "cauchy" | "none".
     kernel_scale:          kernel scale as a fraction of the adaptive sigma
                            (the scale itself, or its cap with mad_scale).
-    mad_scale:             re-estimate the kernel scale every iteration as
+    mad_scale:             once converged, re-estimate the kernel scale as
                            the kernel's 95%-efficiency constant times the
                            residuals' MAD-based sigma, capped by
                            kernel_scale * sigma and floored at
-                           min_kernel_scale (m).
+                           min_kernel_scale (m), and iterate on.  Off by
+                           default: with rolling-shutter (un-deskewed) scans
+                           in turns the narrow scale keeps the ground and
+                           mutes the walls, so rotation errors grew (0.47 vs
+                           0.37 deg worst pair on simulated KITTI 07).
     correspondence_factor: correspondence search radius = factor * sigma.
     initial_threshold:     sigma before any motion was observed, m.
     min_motion:            model deviations below this (m) do not update sigma.
@@ -108,10 +120,10 @@ class IcpConfig:
     max_iterations: int = 50
     convergence: float = 1e-4
     reassociate: float = 1e-2
-    degeneracy: float = 5e-3
+    degeneracy: float = 1e-4
     kernel: str = "tukey"
     kernel_scale: float = 0.5
-    mad_scale: bool = True
+    mad_scale: bool = False
     min_kernel_scale: float = 0.02
     correspondence_factor: float = 3.0
     initial_threshold: float = 2.0
@@ -223,8 +235,10 @@ def align_point_to_plane(
     drops to the residuals' own (MAD) scale and the iterations continue.
 
     Returns the world pose and the quality of the last correspondences at
-    that pose; inliers are those with |residual| <= the final Tukey scale
-    (``kernel_scale``, or its MAD refinement), whatever the kernel.
+    that pose; inliers are those with |residual| <= the MAD-based Tukey
+    scale (~4.7 x the residuals' MAD sigma, >= ``min_kernel_scale``, capped
+    by ``kernel_scale``; with ``mad_scale`` the one of the refinement,
+    otherwise taken from the final residuals), whatever the kernel.
     """
     rot = initial_guess[:3, :3].copy()
     trans = initial_guess[:3, 3].copy()
@@ -234,6 +248,7 @@ def align_point_to_plane(
     moved = math.inf  # |(omega, v)| accumulated since the last correspondence search
     scale = inlier = kernel_scale
     refine = mad_scale and kernel != "none"
+    refine_quality = not refine  # the quality's inlier scale still to set from the MAD
     for iterations in range(1, max_iterations + 1):
         if moved > reassociate:
             world = source @ rot.T + trans
@@ -270,6 +285,12 @@ def align_point_to_plane(
     pose[:3, :3] = rot
     pose[:3, 3] = trans
     world = source[sel] @ rot.T + trans if len(sel) else np.empty((0, 3))
+    if refine_quality and len(sel):
+        # No MAD refinement ran: the quality's inliers still use the MAD-based
+        # Tukey scale of the final residuals (the pose does not depend on it).
+        final = np.einsum("ij,ij->i", normals, world - targets)
+        sigma_r = 1.4826 * float(np.median(np.abs(final)))
+        inlier = min(kernel_scale, max(min_kernel_scale, _TUNING["tukey"] * sigma_r))
     quality = compute_quality(world, targets, normals, len(source), iterations, inlier)
     return pose, quality
 

@@ -119,6 +119,8 @@ def _export_metrics(out: Path, metrics: dict[str, Any], scans: CacheEntry, traje
     _, poses, gt = _estimate(scans, trajectory)
     _write_text(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
     _write_text(out / "metrics.md", metrics_markdown(metrics, title))
-    _atomic(out / "trajectory.png", lambda tmp: plot_top_view(gt, poses, tmp, title))
+    # KITTI's camera frame has y down and z forward; every other ground truth here is z up
+    plane = ("x", "z") if scans.meta.get("gt_frame") == "camera" else ("x", "y")
+    _atomic(out / "trajectory.png", lambda tmp: plot_top_view(gt, poses, tmp, title, plane=plane))
     if metrics.get("segments"):
         _atomic(out / "segment_errors.png", lambda tmp: plot_segment_errors(metrics["per_length"], tmp))

@@ -19,23 +19,16 @@ import numpy as np
 
 import inaf_batch
 from inaf_batch.sim.writers import DriveScan, write_mcap
-from inaf_batch.sources.kitti import read_bin
+from inaf_batch.sources.kitti import estimate_sweep_channels, read_bin
 from inaf_batch.sources.rosbag import McapSource
 
 REAL = Path(__file__).resolve().parent.parent / "tests/data/kitti_real_00_f01-10/sequences/00/velodyne"
 EPOCH_S = 1_600_000_000.0
 
 
-def sweep_channels(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    azimuth = np.arctan2(points[:, 1], points[:, 0])
-    elevation = np.arctan2(points[:, 2], np.linalg.norm(points[:, :2], axis=1))
-    ring = np.clip(np.round((elevation + 0.43) / 0.0077), 0, 63).astype(np.uint16)
-    return ((np.pi - azimuth) / (2 * np.pi) * 0.1 - 0.05).astype(np.float32), ring
-
-
 def drive(frames: int):
     scans = [read_bin(p) for p in sorted(REAL.glob("*.bin"))]
-    channels = [sweep_channels(s) for s in scans]
+    channels = [estimate_sweep_channels(s) for s in scans]
     for i in range(frames):
         k = i % len(scans)
         yield DriveScan(i, EPOCH_S + 0.1 * i, scans[k], channels[k][0], channels[k][1], np.eye(4))

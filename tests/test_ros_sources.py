@@ -20,7 +20,7 @@ from inaf_batch.sim.writers import DriveScan, ros1_typestore, ros2_msgdef, ros2_
 from inaf_batch.sources import rosbag
 from inaf_batch.sources.base import FrameSelection
 from inaf_batch.sources.detect import open_source
-from inaf_batch.sources.kitti import KittiSource, read_calib
+from inaf_batch.sources.kitti import KittiSource, estimate_sweep_channels, read_calib
 from inaf_batch.sources.rosbag import Bag1Source, Bag2Source, McapSource
 
 from .conftest import REAL_KITTI
@@ -29,13 +29,6 @@ SEQ = REAL_KITTI / "sequences" / "00"
 FRAMES = 4
 PC2 = "sensor_msgs/msg/PointCloud2"
 EPOCH = 1_317_384_506  # stamps made absolute (s), as a recorder writes them
-
-
-def sweep_channels(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    azimuth = np.arctan2(points[:, 1], points[:, 0])
-    elevation = np.arctan2(points[:, 2], np.linalg.norm(points[:, :2], axis=1))
-    ring = np.clip(np.round((elevation + 0.43) / 0.0077), 0, 63).astype(np.uint16)
-    return ((np.pi - azimuth) / (2 * np.pi) * 0.1).astype(np.float32), ring
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +44,7 @@ def drive():
         points = np.fromfile(SEQ / "velodyne" / f"{i:06d}.bin", dtype=np.float32).reshape(-1, 4)
         pose = lidar[i].copy()
         pose[:3, :3] = orthonormalize(pose[:3, :3])
-        point_time, ring = sweep_channels(points)
+        point_time, ring = estimate_sweep_channels(points)
         scans.append(DriveScan(i, EPOCH + times[i], points, point_time, ring, pose))
     return scans
 

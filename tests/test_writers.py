@@ -17,7 +17,7 @@ from inaf_batch.errors import InputError
 from inaf_batch.geometry.dual_quaternion import matrix_from_quaternion
 from inaf_batch.geometry.se3 import kitti_lines_to_poses, orthonormalize
 from inaf_batch.sim.writers import DriveScan, write_bag1, write_bag2, write_kitti, write_mcap
-from inaf_batch.sources.kitti import KittiSource, locate, read_calib
+from inaf_batch.sources.kitti import KittiSource, estimate_sweep_channels, locate, read_calib
 
 from .conftest import REAL_KITTI
 
@@ -49,14 +49,6 @@ def real():
                                  stamps=[float(t) for t in time_lines], camera=camera, lidar=lidar)
 
 
-def sweep_channels(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """A per-point time (a 10 Hz sweep by azimuth) and a ring (64 elevation bins) for the real points."""
-    azimuth = np.arctan2(points[:, 1], points[:, 0])
-    elevation = np.arctan2(points[:, 2], np.linalg.norm(points[:, :2], axis=1))
-    ring = np.clip(np.round((elevation + 0.43) / 0.0077), 0, 63).astype(np.uint16)
-    return ((np.pi - azimuth) / (2 * np.pi) * 0.1).astype(np.float32), ring
-
-
 @pytest.fixture(scope="module")
 def scans(real):
     """DriveScans with the real points and the real ground truth in the LiDAR frame (rotations
@@ -65,7 +57,7 @@ def scans(real):
     for i in range(FRAMES):
         pose = real.lidar[i].copy()
         pose[:3, :3] = orthonormalize(pose[:3, :3])
-        point_time, ring = sweep_channels(real.points[i])
+        point_time, ring = estimate_sweep_channels(real.points[i])
         out.append(DriveScan(frame=i + 1, stamp=real.stamps[i], points=real.points[i], point_time=point_time, ring=ring, pose=pose))
     return out
 

@@ -178,3 +178,13 @@ class KittiSource:
     def scans(self) -> Iterator[Scan]:
         for frame, stamp, path in zip(self.frame_ids, self.stamps, self.bins):
             yield Scan(frame=int(frame), stamp=float(stamp), points=read_bin(path))
+
+
+def estimate_sweep_channels(points: np.ndarray, period_s: float = DEFAULT_PERIOD_S) -> tuple[np.ndarray, np.ndarray]:
+    """KITTI's .bin scans carry no per-point time or ring. Estimated from each point's azimuth (a
+    clockwise sweep, one period a turn) and elevation (64 bins over the HDL-64E's 26.9 degrees),
+    for writing real scans into ROS layouts that need both. Times lie in [0, period)."""
+    azimuth = np.arctan2(points[:, 1], points[:, 0])
+    elevation = np.arctan2(points[:, 2], np.linalg.norm(points[:, :2], axis=1))
+    ring = np.clip(np.round((elevation + 0.43) / 0.0077), 0, 63).astype(np.uint16)
+    return ((np.pi - azimuth) / (2 * np.pi) * period_s).astype(np.float32), ring

@@ -64,6 +64,9 @@ def _print_record(record: Any) -> None:
 def print_summary(result: Any) -> None:
     """Where the outputs are and the headline metrics of a run."""
     metrics = result.metrics
+    manifest = result.manifest
+    if "topic" in manifest:  # what was picked in a ROS log, so a wrong guess is seen at once
+        click.echo(f"read {manifest['topic']} of {manifest['source']}; ground truth: {manifest.get('gt_topic') or 'none'}")
     click.echo(f"outputs in {result.out}/")
     if metrics is not None:
         segment = "n/a (path < 100 m)" if metrics["t_err_pct"] is None else f"{metrics['t_err_pct']:.3f} % / {metrics['r_err_deg_per_100m']:.4f} deg/100m"

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import queue
 import threading
-import time
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
@@ -61,10 +60,6 @@ class StreamedInput:
             table = item if columns is None else item.select(columns)
             yield from table.to_batches(max_chunksize=batch_size)
 
-    def read_table(self, columns: list[str] | None = None) -> pa.Table:
-        batches = list(self.iter_batches(columns))
-        return pa.Table.from_batches(batches) if batches else pa.table({})
-
 
 def run_upstream(compute: Any, streamed: StreamedInput) -> tuple[Future, ThreadPoolExecutor]:
     """Start `compute()` (which returns the committed entry) on a thread feeding `streamed`."""
@@ -90,6 +85,3 @@ def join_upstream(future: Future, pool: ThreadPoolExecutor, streamed: StreamedIn
     finally:
         pool.shutdown(wait=True)
 
-
-def elapsed(started: float) -> float:
-    return time.perf_counter() - started

@@ -29,17 +29,22 @@ def _instances(faces: np.ndarray, n: int, nv: int) -> tuple[np.ndarray, np.ndarr
     return tri, owner
 
 
-def boxes(centre: np.ndarray, half: np.ndarray, yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Oriented boxes (yaw about z): ``centre`` (n,3), ``half`` extents (n,3), ``yaw`` (n,)."""
-    centre, half, yaw = np.atleast_2d(centre), np.atleast_2d(half), np.atleast_1d(yaw)
-    n = len(centre)
-    local = _BOX_CORNERS[None, :, :] * half[:, None, :]
+def _placed(local: np.ndarray, centre: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """(n, k, 3) object-frame vertices turned by each object's yaw about z and moved to its centre."""
     c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
     v = np.empty_like(local)
     v[..., 0] = c * local[..., 0] - s * local[..., 1]
     v[..., 1] = s * local[..., 0] + c * local[..., 1]
     v[..., 2] = local[..., 2]
-    v += centre[:, None, :]
+    return v + centre[:, None, :]
+
+
+def boxes(centre: np.ndarray, half: np.ndarray, yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Oriented boxes (yaw about z): ``centre`` (n,3), ``half`` extents (n,3), ``yaw`` (n,)."""
+    centre, half, yaw = np.atleast_2d(centre), np.atleast_2d(half), np.atleast_1d(yaw)
+    n = len(centre)
+    local = _BOX_CORNERS[None, :, :] * half[:, None, :]
+    v = _placed(local, centre, yaw)
     tri, owner = _instances(_BOX_FACES, n, 8)
     return v.reshape(-1, 3), tri, owner
 
@@ -118,12 +123,7 @@ def gable_roofs(centre: np.ndarray, half: np.ndarray, yaw: np.ndarray, rise: np.
          np.stack([-hx, hy, z0], -1), np.stack([-hx, z0, rise], -1), np.stack([hx, z0, rise], -1)],
         axis=1,
     )
-    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-    v = np.empty_like(local)
-    v[..., 0] = c * local[..., 0] - s * local[..., 1]
-    v[..., 1] = s * local[..., 0] + c * local[..., 1]
-    v[..., 2] = local[..., 2]
-    v += centre[:, None, :]
+    v = _placed(local, centre, yaw)
     f = np.array([[0, 1, 5], [0, 5, 4], [3, 4, 5], [3, 5, 2], [0, 4, 3], [1, 2, 5]], dtype=np.int64)
     tri, owner = _instances(f, n, 6)
     return v.reshape(-1, 3), tri, owner

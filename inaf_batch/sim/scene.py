@@ -864,7 +864,7 @@ class Scene:
         return centre[:, :2], s_mid, half, yaw, h
 
     def _build_urban(self) -> None:
-        rng, L = self._rng, self.layout
+        rng = self._rng
         self._taken: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
 
         def gaps(n):

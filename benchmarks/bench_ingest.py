@@ -38,13 +38,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=1000)
     parser.add_argument("--layout", default="velodyne")
+    parser.add_argument("--compression", default="zstd", choices=["zstd", "lz4", "none"], help="of the MCAP's chunks")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "drive.mcap"
         started = time.perf_counter()
-        write_mcap(drive(args.frames), path, layout=args.layout)
+        write_mcap(drive(args.frames), path, layout=args.layout, compression=args.compression)
         written = time.perf_counter() - started
-        print(f"wrote {args.frames} clouds ({args.layout} layout, {path.stat().st_size / 1e9:.2f} GB) in {written:.1f} s")
+        print(f"wrote {args.frames} clouds ({args.layout} layout, {args.compression} chunks, {path.stat().st_size / 1e9:.2f} GB) in {written:.1f} s")
 
         source = McapSource(path)
         started = time.perf_counter()

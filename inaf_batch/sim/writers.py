@@ -460,15 +460,23 @@ def write_mcap(
     pose_topic: str = "/ground_truth/pose",
     tf_topic: str = "/tf",
     overwrite: bool = False,
+    compression: str = "zstd",
+    chunk_size: int = 1024 * 1024,
 ) -> WriteSummary:
-    """A bare ``.mcap`` (profile ros2, CDR messages, ros2msg schemas, zstd chunks)."""
+    """A bare ``.mcap`` (profile ros2, CDR messages, ros2msg schemas; chunks of ``chunk_size``
+    bytes compressed with ``compression``: zstd, lz4 or none)."""
+    from mcap.writer import CompressionType
     from mcap_ros2.writer import Writer
+
+    kinds = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+    if compression not in kinds:
+        raise ValueError(f"compression '{compression}' is not one of {', '.join(kinds)}")
 
     lay = get_layout(layout)
     topics = _Topics(lidar_topic, pose_topic, tf_topic, frame_id, world_frame)
     with _staged_output(path, overwrite) as staged:
         with open(staged, "wb") as stream:
-            writer = Writer(stream)
+            writer = Writer(stream, chunk_size=chunk_size, compression=kinds[compression])
             count, poses = _stream_ros(scans, _McapRos2Sink(writer, topics), lay)
             writer.finish()
     return WriteSummary(Path(path), "mcap", count, poses)

@@ -42,6 +42,7 @@ Layouts (offsets in bytes; all little endian):
 from __future__ import annotations
 
 import operator
+import sys
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
@@ -462,8 +463,9 @@ class _Plan:
     packed: int  # width * point_step
 
 
-def _plan(fields: Iterable[object], point_step: object, row_step: object, width: object, height: object,
-          data: object) -> tuple[_Plan, int, int, int, int]:
+def _layout(fields: Iterable[object], point_step: object, row_step: object, width: object, height: object,
+            data_length: int) -> tuple[dict[str, PointField], int, int, int, int]:
+    """The checks of a cloud's declared layout against its data length; the fields used by role."""
     point_step = _int(point_step, "point_step")
     width = _int(width, "width")
     height = _int(height, "height")
@@ -487,20 +489,28 @@ def _plan(fields: Iterable[object], point_step: object, row_step: object, width:
     for role, f in used.items():
         if f.count != 1:
             raise CloudError(f"field '{f.name}' ({role}) has count {f.count}: it must be a single value")
-
-    try:
-        buffer = memoryview(data).cast("B")  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        raise CloudError(f"data is not a contiguous byte buffer ({type(data).__name__})") from None
     organised = height > 1
     packed = width * point_step
     if organised and row_step < packed:
         raise CloudError(f"row_step {row_step} is smaller than width {width} x point_step {point_step}")
     needed = 0 if width == 0 or height == 0 else (row_step * (height - 1) + packed if organised else packed)
-    if len(buffer) < needed:
+    if data_length < needed:
         declared = f"{height} rows of row_step {row_step}" if organised else f"{width} points of point_step {point_step}"
-        raise CloudError(f"data is {len(buffer)} bytes, shorter than the {needed} declared ({declared})")
-    return _Plan(used, buffer, organised, packed), point_step, row_step, width, height
+        raise CloudError(f"data is {data_length} bytes, shorter than the {needed} declared ({declared})")
+    return used, point_step, row_step, width, height
+
+
+def _plan(fields: Iterable[object], point_step: object, row_step: object, width: object, height: object,
+          data: object) -> tuple[_Plan, int, int, int, int]:
+    try:
+        buffer = memoryview(data).cast("B")  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        buffer = None
+    if buffer is None:
+        _layout(fields, point_step, row_step, width, height, sys.maxsize)  # a field error first, if there is one
+        raise CloudError(f"data is not a contiguous byte buffer ({type(data).__name__})")
+    used, point_step, row_step, width, height = _layout(fields, point_step, row_step, width, height, len(buffer))
+    return _Plan(used, buffer, height > 1, width * point_step), point_step, row_step, width, height
 
 
 def check(
@@ -510,10 +520,14 @@ def check(
     width: int,
     height: int,
     is_bigendian: bool,
-    data: bytes | bytearray | memoryview | np.ndarray,
+    data: bytes | bytearray | memoryview | np.ndarray | int,
 ) -> None:
-    """The checks of ``decode`` (fields, sizes) without reading a point: cheap, for an index pass."""
-    _plan(fields, point_step, row_step, width, height, data)
+    """The checks of ``decode`` (fields, sizes) without reading a point: cheap, for an index pass.
+    ``data`` may be the payload or only its length."""
+    if isinstance(data, int):
+        _layout(fields, point_step, row_step, width, height, data)
+    else:
+        _plan(fields, point_step, row_step, width, height, data)
 
 
 def decode(

@@ -54,6 +54,8 @@ import numpy as np
 from inaf_batch.errors import InafError, InputError
 from inaf_batch.sources.base import FrameSelection, Scan
 from inaf_batch.sources.ground_truth import GT_TYPES, POSE_TYPES, TF_TYPES, PoseError, PoseTrack, Sample, samples_from_message, stamp_ns, strip_frame
+from inaf_batch.prefetch import prefetch
+from inaf_batch.sources.mcap_heads import CloudHead, HeadError, chunk_messages, chunks_in_time_order, iter_heads, parse_cloud_head, read_chunk
 from inaf_batch.sources.pointcloud2 import CloudError, check, decode
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
@@ -107,6 +109,18 @@ class RawMessage:
     log_ns: int
     file: Path
     deserialize: Callable[[], Any]  # -> the message object (attributes as in the .msg)
+    head: CloudHead | None = None  # a cloud read only up to its points (the MCAP index pass)
+
+    def cloud_head(self, k: int) -> CloudHead:
+        """The cloud's head: parsed from the prefix, or from the deserialised message."""
+        if self.head is not None:
+            return self.head
+        with _rephrased(self.file, f"{self.topic} message {k}: cannot be decoded"):
+            msg = self.deserialize()
+        try:
+            return CloudHead.of(msg)
+        except (AttributeError, TypeError) as err:
+            raise InputError(self.file, f"{self.topic} message {k}: not a PointCloud2 ({_one_line(err)})") from None
 
 
 def _ros1_default_store() -> Any:
@@ -152,6 +166,7 @@ class _McapLog:
                 reader = self._reader(stream)
                 self.profile = reader.get_header().profile
                 summary = reader.get_summary()
+                self.summary = summary if summary is not None and summary.chunk_indexes else None
                 if summary is None:  # unindexed: one scan of the records
                     schemas, channels, counts = self._scan(stream)
                 else:
@@ -229,8 +244,54 @@ class _McapLog:
 
         return run
 
+    HEAD_BYTES = 4096  # enough for a PointCloud2 head with dozens of fields
+
+    def heads(self, topics: Sequence[str], cloud_topic: str) -> list[RawMessage] | None:
+        """The index pass's messages: the cloud topic's as heads (parsed without decompressing
+        their points), the others whole; None when the file has no chunk index, when a head does
+        not parse, or when the first head disagrees with the deserialised first cloud (a
+        non-standard definition): the caller then reads every message whole."""
+        if self.summary is None:
+            return None
+        ids = {cid: (self.HEAD_BYTES if c.topic == cloud_topic else None) for cid, c in self.channels.items() if c.topic in topics}
+        out: list[RawMessage] = []
+        with _rephrased(self.path, "corrupt or truncated MCAP"), open(self.path, "rb") as stream:
+            try:
+                for item in iter_heads(stream, self.summary, ids):
+                    channel = self.channels[item.channel_id]
+                    head = None
+                    if ids[item.channel_id] is not None:
+                        if channel.message_encoding not in SUPPORTED_ENCODINGS:
+                            return None
+                        head = parse_cloud_head(item.data, channel.message_encoding)
+                    schema = self.schemas.get(channel.schema_id)
+                    deserialize = self._deserializer(schema, channel, item.data) if item.complete else _no_body
+                    out.append(RawMessage(channel.topic, item.log_time, self.path, deserialize, head))
+            except HeadError:
+                return None
+        first = next((m for m in out if m.topic == cloud_topic), None)
+        if first is not None and not self._head_matches(first, cloud_topic):
+            return None
+        return out
+
+    def _head_matches(self, first: RawMessage, cloud_topic: str) -> bool:
+        with closing(self.messages([cloud_topic])) as messages:
+            whole = next(messages, None)
+            try:
+                return whole is not None and CloudHead.of(whole.deserialize()) == first.head
+            except Exception:  # noqa: BLE001 - a message that does not deserialise: the full pass reports it
+                return False
+
     def messages(self, topics: Sequence[str]) -> Iterator[RawMessage]:
+        """The messages of ``topics`` in log-time order. An indexed file whose chunks follow one
+        another in time is read chunk by chunk, the next chunk read and decompressed in a
+        thread while this one is decoded; any other file through the mcap reader."""
         if not topics:
+            return
+        ids = {cid for cid, c in self.channels.items() if c.topic in topics}
+        chunks = None if self.summary is None else chunks_in_time_order(self.summary, ids)
+        if chunks is not None:
+            yield from self._chunked_messages(chunks, ids)
             return
         with _rephrased(self.path, "corrupt or truncated MCAP"):
             stream = open(self.path, "rb")
@@ -246,6 +307,32 @@ class _McapLog:
                 yield RawMessage(channel.topic, message.log_time, self.path, self._deserializer(schema, channel, message.data))
         finally:
             stream.close()
+
+    def _chunked_messages(self, chunks: list[Any], ids: set[int]) -> Iterator[RawMessage]:
+        with _rephrased(self.path, "corrupt or truncated MCAP"):
+            stream = open(self.path, "rb")
+
+        def decompressed() -> Iterator[bytes]:
+            for chunk in chunks:
+                with _rephrased(self.path, "corrupt or truncated MCAP"):
+                    yield read_chunk(stream, chunk)
+
+        records_ahead = prefetch(decompressed(), depth=2)
+        try:
+            for records in records_ahead:
+                with _rephrased(self.path, "corrupt or truncated MCAP"):
+                    found = chunk_messages(records, ids)
+                for log_time, channel_id, payload in found:
+                    channel = self.channels[channel_id]
+                    schema = self.schemas.get(channel.schema_id)
+                    yield RawMessage(channel.topic, log_time, self.path, self._deserializer(schema, channel, payload))
+        finally:
+            records_ahead.close()
+            stream.close()
+
+
+def _no_body() -> Any:
+    raise ValueError("only the head of this message was read")
 
 
 class _RosbagsLog:
@@ -448,6 +535,16 @@ class RosSource:
             messages.close()
         return strip_frame(header.frame_id)
 
+    @contextmanager
+    def _index_messages(self, topics: list[str]) -> Iterator[Iterator[RawMessage]]:
+        """The index pass's messages: an indexed MCAP's clouds as heads only, else all whole."""
+        heads = self.log.heads(topics, self.topic) if isinstance(self.log, _McapLog) else None
+        if heads is not None:
+            yield iter(heads)
+            return
+        with closing(self.log.messages(topics)) as messages:
+            yield messages
+
     @cached_property
     def _index(self) -> _Index:
         cloud, choice, topics = self.topic, self._choice, self.log.topics
@@ -458,23 +555,22 @@ class RosSource:
         frame_id = child
         samples: dict[str, list[Sample]] = {t: [] for t in gt_topics}
         counts: Counter[str] = Counter()
-        with closing(self.log.messages([cloud, *gt_topics])) as messages:
+        with self._index_messages([cloud, *gt_topics]) as messages:
             for raw in messages:
                 k = counts[raw.topic]
                 counts[raw.topic] += 1
-                msg = self._deserialize(raw, k)
                 if raw.topic == cloud:
+                    head = raw.cloud_head(k)
                     try:
-                        check(msg.fields, msg.point_step, msg.row_step, msg.width, msg.height, msg.is_bigendian, msg.data)
-                        stamps.append(stamp_ns(msg.header))
+                        check(head.fields, head.point_step, head.row_step, head.width, head.height, head.is_bigendian, head.data_length)
                     except CloudError as err:
                         raise InputError(raw.file, f"{cloud} message {k}: {err.problem}") from None
-                    except (AttributeError, TypeError) as err:
-                        raise InputError(raw.file, f"{cloud} message {k}: not a PointCloud2 ({_one_line(err)})") from None
+                    stamps.append(head.stamp_ns)
                     logs.append(raw.log_ns)
                     if frame_id is None:
-                        frame_id = strip_frame(msg.header.frame_id)
+                        frame_id = strip_frame(head.frame_id)
                 else:
+                    msg = self._deserialize(raw, k)
                     try:
                         samples[raw.topic].extend(samples_from_message(topics[raw.topic].msgtype or "", msg, raw.log_ns, child))
                     except (AttributeError, TypeError, ValueError) as err:

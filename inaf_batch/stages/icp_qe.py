@@ -11,7 +11,7 @@ from inaf_batch.geometry import dual_quaternion
 from inaf_batch.registration.deskew import deskew
 from inaf_batch.registration.icp import FrameRegistration, IcpConfig, ScanToMapOdometry
 from inaf_batch.schemas import load_schema
-from inaf_batch.stages.streaming import prefetch
+from inaf_batch.prefetch import prefetch
 from inaf_batch.stages.tables import fixed_column, iter_points
 
 

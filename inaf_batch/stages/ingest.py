@@ -11,7 +11,7 @@ import pyarrow as pa
 from inaf_batch.dag import Stage, StageContext, register
 from inaf_batch.schemas import load_schema
 from inaf_batch.sources.base import Scan
-from inaf_batch.stages.streaming import prefetch
+from inaf_batch.prefetch import prefetch
 from inaf_batch.stages.tables import fixed_column, list_column
 
 
@@ -25,8 +25,14 @@ class IngestConfig:
             raise ValueError("row_group_scans must be at least 1")
 
 
+def _points_column(offsets: np.ndarray, values: np.ndarray) -> pa.ListArray:
+    return pa.ListArray.from_arrays(pa.array(offsets), pa.array(values, type=pa.float32()))
+
+
 def _batch(scans: list[Scan], gt: list[np.ndarray | None]) -> pa.Table:
-    points = [s.points for s in scans]
+    columns = np.concatenate([s.points for s in scans]).T.copy()  # one transposing copy: x, y, z, i contiguous
+    offsets = np.zeros(len(scans) + 1, dtype=np.int32)
+    np.cumsum([len(s.points) for s in scans], out=offsets[1:])
     has_gt = np.array([g is not None for g in gt])
     gt_rows = np.stack([g if g is not None else np.full((4, 4), np.nan) for g in gt])
     times = [s.point_time for s in scans]
@@ -39,10 +45,10 @@ def _batch(scans: list[Scan], gt: list[np.ndarray | None]) -> pa.Table:
         {
             "frame": pa.array([s.frame for s in scans], type=pa.int32()),
             "stamp": pa.array([s.stamp for s in scans], type=pa.float64()),
-            "x": list_column([p[:, 0] for p in points], pa.float32()),
-            "y": list_column([p[:, 1] for p in points], pa.float32()),
-            "z": list_column([p[:, 2] for p in points], pa.float32()),
-            "intensity": list_column([p[:, 3] for p in points], pa.float32()),
+            "x": _points_column(offsets, columns[0]),
+            "y": _points_column(offsets, columns[1]),
+            "z": _points_column(offsets, columns[2]),
+            "intensity": _points_column(offsets, columns[3]),
             "point_time": point_time,
             "gt_pose": fixed_column(gt_rows, 16, nulls=~has_gt),
         },
@@ -53,10 +59,11 @@ def _batch(scans: list[Scan], gt: list[np.ndarray | None]) -> pa.Table:
 def _finite(scan: Scan, keep_time: bool) -> tuple[Scan, int]:
     if not keep_time and scan.point_time is not None:
         scan = Scan(scan.frame, scan.stamp, scan.points, None)
-    keep = np.isfinite(scan.points).all(axis=1)
-    dropped = int(keep.size - keep.sum())
-    if not dropped:
+    finite = np.isfinite(scan.points)
+    if finite.all():  # the common case, decided on the flat array (a per-row test is far slower)
         return scan, 0
+    keep = finite.all(axis=1)
+    dropped = int(keep.size - keep.sum())
     point_time = None if scan.point_time is None else scan.point_time[keep]
     return Scan(scan.frame, scan.stamp, np.ascontiguousarray(scan.points[keep]), point_time), dropped
 

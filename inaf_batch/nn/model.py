@@ -1,0 +1,169 @@
+"""The odometry network: branch encoders, fusion and the LSTM head, from one config.
+
+The DL-PE range-image CNN is *not* part of :class:`OdometryNet`: it is the expensive step, so the
+pipeline runs :func:`build_range_encoder`'s module separately and caches theta_DL; the net takes
+those features. End-to-end training runs the encoder first and passes its output in.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, fields
+from typing import Any, NamedTuple
+
+import torch
+from torch import Tensor, nn
+
+from inaf_batch.nn.encoders import ACTIVATIONS, IcpQeEncoder, RangeImageEncoder
+from inaf_batch.nn.fusion import DirectFusion, Fusion, SingleBranch
+from inaf_batch.nn.head import LstmHead, LstmState
+from inaf_batch.nn.pose import apply_correction
+
+__all__ = ["BRANCHES", "FUSIONS", "ModelConfig", "NetOutput", "OdometryNet", "build_range_encoder", "count_parameters"]
+
+BRANCHES = ("icp", "dl")
+FUSIONS = ("direct", "single")
+BASES = ("icp", "identity")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture of :class:`OdometryNet` (and of the range encoder whose output it takes).
+
+    ``branches``: which of "icp" / "dl" feed the fusion; ``fusion``: "direct" for both, "single"
+    for one. ``base``: what the head's correction is applied to, the ICP relative transform
+    ("icp") or the identity ("identity", a pure learned odometry). ``icp_in_dim`` defaults to the
+    ICP-QE stage's columns: dual quaternion (8), fitness, inlier_rmse, correspondences,
+    eigenvalues (6), iterations.
+    """
+
+    branches: tuple[str, ...] = ("icp", "dl")
+    icp_in_dim: int = 18
+    icp_dim: int = 64
+    icp_hidden: int = 128
+    icp_depth: int = 2
+    dl_dim: int = 64
+    range_channels: int = 16
+    range_width: int = 32
+    range_blocks: int = 3
+    fusion: str = "direct"
+    fusion_dim: int = 128
+    fusion_hidden: int = 128
+    fusion_depth: int = 1
+    activation: str = "relu"
+    lstm_hidden: int = 128
+    lstm_layers: int = 1
+    base: str = "icp"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "branches", tuple(self.branches))
+        b = self.branches
+        if not b or len(set(b)) != len(b) or any(x not in BRANCHES for x in b):
+            raise ValueError(f"branches must be distinct names from {BRANCHES}, got {list(b)}")
+        if self.fusion not in FUSIONS:
+            raise ValueError(f"unknown fusion {self.fusion!r}; expected one of {', '.join(FUSIONS)}")
+        if (self.fusion == "single") != (len(b) == 1):
+            raise ValueError(f"fusion {self.fusion!r} does not fit branches {list(b)}")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"unknown activation {self.activation!r}; expected one of {', '.join(ACTIVATIONS)}")
+        if self.base not in BASES:
+            raise ValueError(f"unknown base {self.base!r}; expected one of {', '.join(BASES)}")
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name in ("branches", "fusion", "activation", "base"):
+                continue
+            if not isinstance(v, int) or isinstance(v, bool):
+                raise ValueError(f"{f.name} must be an integer, got {v!r}")  # noqa: TRY004 - one error type for configs
+            if v < (0 if f.name.endswith(("_depth", "_blocks")) else 1):
+                raise ValueError(f"{f.name} out of range: {v}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-safe dict (``branches`` as a list)."""
+        d = dataclasses.asdict(self)
+        d["branches"] = list(self.branches)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
+        """Inverse of :meth:`to_dict`; missing keys take the defaults, unknown keys are refused."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown model config keys: {', '.join(unknown)}")
+        d = dict(d)
+        if "branches" in d:
+            if isinstance(d["branches"], str) or not all(isinstance(x, str) for x in d["branches"]):
+                raise ValueError(f"branches must be a list of names, got {d['branches']!r}")
+            d["branches"] = tuple(d["branches"])
+        return cls(**d)
+
+
+class NetOutput(NamedTuple):
+    """``relative``: ``base @ exp(correction)`` ``(B, T, 4, 4)``; ``correction`` ``(B, T, 6)``;
+    ``z``: fused features; ``weights``: fusion weights or None; ``state``: the LSTM state."""
+
+    relative: Tensor
+    correction: Tensor
+    z: Tensor
+    weights: Tensor | None
+    state: LstmState
+
+
+def build_range_encoder(config: ModelConfig) -> RangeImageEncoder:
+    """The DL-PE range-image encoder whose theta_DL (``config.dl_dim``) the net consumes."""
+    return RangeImageEncoder(config.range_channels, config.dl_dim, config.range_width, config.range_blocks,
+                             config.activation)
+
+
+class OdometryNet(nn.Module):
+    """ICP-QE encoder (if "icp" is a branch), fusion, LSTM head, correction of a base motion.
+
+    ``forward(icp_features (B,T,F) | None, dl_features (B,T,D) | None, base (B,T,4,4) | None)``:
+    features of the configured branches are required (others are ignored); ``base`` is required
+    for ``base="icp"`` and defaults to the identity for ``base="identity"``.
+    """
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        c = config
+        self.icp_encoder: IcpQeEncoder | None = None
+        if "icp" in c.branches:
+            self.icp_encoder = IcpQeEncoder(c.icp_in_dim, c.icp_dim, c.icp_hidden, c.icp_depth, c.activation)
+        self.fusion: Fusion
+        if c.fusion == "direct":
+            self.fusion = DirectFusion(c.icp_dim, c.dl_dim, c.fusion_dim, c.fusion_hidden, c.fusion_depth, c.activation)
+        else:
+            dim = c.icp_dim if c.branches == ("icp",) else c.dl_dim
+            self.fusion = SingleBranch(dim, c.fusion_dim, c.activation)
+        self.head = LstmHead(c.fusion_dim, c.lstm_hidden, c.lstm_layers)
+
+    def forward(self, icp_features: Tensor | None, dl_features: Tensor | None, base: Tensor | None = None,
+                state: LstmState | None = None) -> NetOutput:
+        c = self.config
+        theta_icp = theta_dl = None
+        if "icp" in c.branches:
+            if icp_features is None:
+                raise ValueError("this model needs icp_features")
+            assert self.icp_encoder is not None
+            theta_icp = self.icp_encoder(icp_features)
+        if "dl" in c.branches:
+            if dl_features is None:
+                raise ValueError("this model needs dl_features")
+            if dl_features.shape[-1] != c.dl_dim:
+                raise ValueError(f"dl_features have {dl_features.shape[-1]} values, expected {c.dl_dim}")
+            theta_dl = dl_features
+        fused = self.fusion(theta_icp, theta_dl)
+        correction, new_state = self.head(fused.z, state)
+        if base is None:
+            if c.base != "identity":
+                raise ValueError("base is required when config.base is 'icp'")
+            base = torch.eye(4, dtype=correction.dtype, device=correction.device).expand(correction.shape[:-1] + (4, 4))
+        elif base.shape != correction.shape[:-1] + (4, 4):
+            raise ValueError(f"base has shape {tuple(base.shape)}, expected {tuple(correction.shape[:-1]) + (4, 4)}")
+        return NetOutput(apply_correction(base, correction), correction, fused.z, fused.weights, new_state)
+
+
+def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
+    """Number of parameter values of ``module`` (optionally only those with ``requires_grad``)."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)

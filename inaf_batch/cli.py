@@ -242,6 +242,71 @@ def demo(out: Path, frames: int, seed: int, cache_dir: Path | None) -> None:
     print_summary(result)
 
 
+def training_options(command: Callable[..., Any]) -> Callable[..., Any]:
+    options = [
+        click.option("--data", required=True, type=click.Path(path_type=Path, exists=True, file_okay=False), help="KITTI root with ground truth (e.g. made by `inaf-batch simulate`)."),
+        click.option("--train", "sequences", default="00-08", show_default=True, help="Sequences to train on: 00-08, or 00,02,05."),
+        click.option("--pipeline", "recipe", required=True, type=click.Choice(["icp_qe", "dl_pe", "direct"]), help="Which learned pipeline's weights to train."),
+        click.option("--out", type=click.Path(path_type=Path), required=True, help="Folder for the checkpoint (NAME.pt), split, history and loss curve."),
+        click.option("--encoder", type=click.Path(path_type=Path, exists=True, dir_okay=False), help="A trained dl_pe checkpoint whose image encoder `direct` fuses (frozen) [default: the shipped dl_pe]."),
+        click.option("--frames", help="Frames A:B of every sequence."),
+        click.option("--window", type=int, default=16, show_default=True, help="Consecutive scan pairs per sample."),
+        click.option("--seed", type=int, default=0, show_default=True),
+        click.option("--cache-dir", type=click.Path(path_type=Path), help="Cache of stage outputs [default: $INAF_CACHE_DIR or ./.inaf-cache]."),
+    ]
+    for option in reversed(options):
+        command = option(command)
+    return command
+
+
+def _encoder_path(recipe: str, encoder: Path | None) -> Path | None:
+    if recipe != "direct" or encoder is not None:
+        return encoder
+    from inaf_batch.weights import resolve
+
+    return resolve("dl_pe")
+
+
+@main.command()
+@training_options
+@click.option("--epochs", type=int, default=200, show_default=True, help="At most this many epochs (early stopping after --patience without improvement).")
+@click.option("--patience", type=int, default=15, show_default=True)
+@click.option("--batch-size", type=int, default=16, show_default=True)
+@click.option("--lr", type=float, default=1e-3, show_default=True, help="Adam's learning rate (x0.9 every 10,000 steps).")
+@click.option("--restart", is_flag=True, help="Start over instead of resuming what --out holds.")
+@friendly_errors
+def train(data: Path, sequences: str, recipe: str, out: Path, encoder: Path | None, frames: str | None, window: int, seed: int,
+          cache_dir: Path | None, epochs: int, patience: int, batch_size: int, lr: float, restart: bool) -> None:
+    """Train a learned pipeline's weights on drives with ground truth; resumes when interrupted."""
+    from inaf_batch.train.odometry import RecipeConfig, parse_sequences, train_pipeline
+    from inaf_batch.train.trainer import TrainConfig
+
+    config = TrainConfig(batch_size=batch_size, learning_rate=lr, max_epochs=epochs, patience=patience, seed=seed)
+    trained = train_pipeline(recipe, data, parse_sequences(sequences), out, cache_dir=cache_dir, frames=frames, train_config=config,
+                             recipe_config=RecipeConfig(window=window), encoder=_encoder_path(recipe, encoder), resume=not restart,
+                             progress=True, stage_progress=tqdm_progress)
+    v, r = trained.validation, trained.result
+    click.echo(f"best epoch {r.best_epoch} of {r.epochs_run} (validation loss {r.best_val_loss:.5f}){' - stopped early' if r.stopped_early else ''}")
+    click.echo(f"validation, per pair: model {v['model_translation_m'] * 100:.2f} cm / {v['model_rotation_deg']:.4f} deg; "
+               f"ICP {v['icp_translation_m'] * 100:.2f} cm / {v['icp_rotation_deg']:.4f} deg ({v['pairs']} pairs)")
+    click.echo(f"checkpoint: {trained.checkpoint}  (use it with --set fusion.weights={trained.checkpoint})")
+
+
+@main.command()
+@training_options
+@click.option("--trials", type=int, default=12, show_default=True)
+@click.option("--epochs", type=int, default=27, show_default=True, help="Epochs of the longest Hyperband bracket.")
+@friendly_errors
+def tune(data: Path, sequences: str, recipe: str, out: Path, encoder: Path | None, frames: str | None, window: int, seed: int,
+         cache_dir: Path | None, trials: int, epochs: int) -> None:
+    """Hyperband search (Optuna) over batch size, learning rate, depth and activation."""
+    from inaf_batch.train.odometry import RecipeConfig, tune_pipeline
+
+    result = tune_pipeline(recipe, data, sequences, out, cache_dir=cache_dir, frames=frames, recipe_config=RecipeConfig(window=window),
+                           encoder=_encoder_path(recipe, encoder), trials=trials, epochs=epochs, seed=seed, stage_progress=tqdm_progress)
+    click.echo(f"best of {len(result.trials)} trials: {result.best_params} (validation loss {result.best_val_loss:.5f}); table in {out / 'tune.md'}")
+
+
 @main.command("eval")
 @click.option("--gt", "gt_path", required=True, type=click.Path(path_type=Path), help="Ground-truth trajectory.")
 @click.option("--est", "est_path", required=True, type=click.Path(path_type=Path), help="Estimated trajectory.")

@@ -7,6 +7,7 @@ setting recomputes that stage and the ones after it, and nothing before.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
@@ -48,6 +49,14 @@ class Stage:
     reads_source: bool = False  # its key includes the source's fingerprint
     streams: bool = False  # a stage reading this one may start before it is committed
     doc: str = ""
+    optional_inputs: tuple[str, ...] = ()  # read when the pipeline has them (a branch of the model)
+    key_extra: Callable[[Any], str | None] | None = None  # e.g. the hash of the weights the config names
+
+    def inputs_in(self, names: Iterable[str]) -> tuple[str, ...]:
+        """The inputs it reads in a pipeline of stages ``names``: the required ones and the
+        optional ones present."""
+        present = set(names)
+        return self.inputs + tuple(n for n in self.optional_inputs if n in present)
 
     @property
     def table_schema(self) -> TableSchema:
@@ -116,6 +125,9 @@ def ordered_stages(pipeline: Pipeline) -> list[Stage]:
         missing = [i for i in stage.inputs if i not in seen]
         if missing:
             raise ConfigError(pipeline.path, f"stage '{name}' needs {', '.join(missing)} before it")
+        late = [i for i in stage.optional_inputs if i in pipeline.stages and i not in seen]
+        if late:
+            raise ConfigError(pipeline.path, f"stage '{name}' reads {', '.join(late)}: list it before '{name}'")
         seen.add(name)
         ordered.append(stage)
     unknown = set(pipeline.sections) - set(stages)
@@ -147,19 +159,25 @@ def plan(
     keys: dict[str, str] = {}
     planned = []
     fingerprint = source.fingerprint()
+    names = [s.name for s in stages]
     for stage in stages:
         config = build_section(stage.name, stage.config_type, pipeline.sections.get(stage.name, {}), by_section.get(stage.name, {}))
-        key = stable_hash(
-            {
-                "stage": stage.name,
-                "version": stage.version,
-                "schema": stage.schema,
-                "config": config,
-                "inputs": {name: keys[name] for name in stage.inputs},
-                "source": fingerprint if stage.reads_source else None,
-                "extra": (extra_key or {}).get(stage.name),
-            }
-        )[:32]
+        parts = {
+            "stage": stage.name,
+            "version": stage.version,
+            "schema": stage.schema,
+            "config": config,
+            "inputs": {name: keys[name] for name in stage.inputs_in(names)},
+            "source": fingerprint if stage.reads_source else None,
+            "extra": (extra_key or {}).get(stage.name),
+        }
+        if stage.key_extra is not None:
+            # keyed by the weights' digest, not by the name or path that found them: two names
+            # of the same tensors share entries
+            parts["weights"] = stage.key_extra(config)
+            if dataclasses.is_dataclass(config) and any(f.name == "weights" for f in dataclasses.fields(config)):
+                parts["config"] = dataclasses.replace(config, weights="")
+        key = stable_hash(parts)[:32]
         keys[stage.name] = key
         planned.append(PlannedStage(stage, config, key, cached=store.contains(stage.name, key)))
     return planned
@@ -228,7 +246,7 @@ def run(
                 done(item, entry, True, started)
                 position += 1
                 continue
-            if partner is not None and item.stage.streams and item.stage.name in partner.stage.inputs:
+            if partner is not None and item.stage.streams and item.stage.name in partner.stage.inputs + partner.stage.optional_inputs:
                 with store.lock(partner.stage.name, partner.key):
                     if reuse(partner) is None:
                         upstream, downstream = _compute_streamed(item, partner, entries, source, store, progress)
@@ -258,7 +276,7 @@ def _compute(
         writer.listener = listener
         context = StageContext(
             config=item.config,
-            inputs={name: entries[name] for name in stage.inputs},
+            inputs={name: entries[name] for name in stage.inputs + stage.optional_inputs if name in entries},
             source=source,
             output=writer,
             progress=progress,

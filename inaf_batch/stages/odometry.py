@@ -1,5 +1,6 @@
-"""odometry: the relative motions of the chosen head, integrated into a trajectory. Here the head
-is the ICP transform itself; the learned LSTM head joins later."""
+"""odometry: the relative motions of the chosen head, integrated into a trajectory: the ICP
+transforms themselves (``head = "icp"``) or the learned model's (``head = "learned"``, from the
+fusion stage)."""
 
 from __future__ import annotations
 
@@ -8,11 +9,13 @@ from dataclasses import dataclass
 import pyarrow as pa
 
 from inaf_batch.dag import Stage, StageContext, register
+from inaf_batch.errors import ConfigError
 from inaf_batch.geometry import se3
 from inaf_batch.schemas import load_schema
 from inaf_batch.stages.tables import fixed_column, poses_column
 
-HEADS = ("icp",)
+HEADS = ("icp", "learned")
+_SOURCE = {"icp": "icp_qe", "learned": "fusion"}
 
 
 @dataclass(frozen=True)
@@ -25,7 +28,10 @@ class OdometryConfig:
 
 
 def compute(ctx: StageContext) -> None:
-    registration = ctx.inputs["icp_qe"].read_table(columns=["frame", "stamp", "relative"])
+    name = _SOURCE[ctx.config.head]
+    if name not in ctx.inputs:
+        raise ConfigError("odometry.head", f"head '{ctx.config.head}' integrates the {name} stage's motions: add it to the pipeline")
+    registration = ctx.inputs[name].read_table(columns=["frame", "stamp", "relative"])
     relatives = poses_column(registration, "relative")
     poses = se3.integrate(relatives)
     ctx.output.write_table(
@@ -45,7 +51,8 @@ STAGE = register(
     Stage(
         name="odometry",
         version=1,
-        inputs=("icp_qe",),
+        inputs=(),
+        optional_inputs=("icp_qe", "fusion"),
         config_type=OdometryConfig,
         schema="trajectory",
         compute=compute,

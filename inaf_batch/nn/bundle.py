@@ -1,0 +1,115 @@
+"""A trained learned odometry as one file: the model config, the range-image settings it was
+trained on, the DL-PE encoder (when the model has the image branch) and the odometry net.
+
+Each pipeline's checkpoint is self-contained; the encoder's own digest (of its tensors, not of
+the file) is kept apart, so pipelines sharing one trained encoder share its cached features."""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from inaf_batch.errors import InputError
+from inaf_batch.geometry.range_image import RangeImageConfig
+from inaf_batch.nn.checkpoint import load_checkpoint, save_checkpoint
+from inaf_batch.nn.encoders import RangeImageEncoder
+from inaf_batch.nn.model import ModelConfig, OdometryNet, build_range_encoder
+
+
+@dataclass
+class LearnedOdometry:
+    config: ModelConfig
+    net: OdometryNet
+    encoder: RangeImageEncoder | None = None  # DL-PE's CNN, for models with the "dl" branch
+    range_image: RangeImageConfig | None = None  # the images the encoder was trained on
+    meta: dict[str, Any] = field(default_factory=dict)
+    sha256: str = ""  # of the file it was loaded from
+
+    @classmethod
+    def create(cls, config: ModelConfig, range_image: RangeImageConfig | None = None) -> "LearnedOdometry":
+        has_dl = "dl" in config.branches
+        if has_dl and range_image is None:
+            raise ValueError("a model with the dl branch needs the range-image settings")
+        return cls(config, OdometryNet(config), build_range_encoder(config) if has_dl else None, range_image if has_dl else None)
+
+    @property
+    def encoder_digest(self) -> str | None:
+        return None if self.encoder is None else tensor_digest(self.encoder)
+
+    def modules(self) -> dict[str, torch.nn.Module]:
+        return {"net": self.net} | ({"encoder": self.encoder} if self.encoder is not None else {})
+
+    def eval(self) -> "LearnedOdometry":
+        for module in self.modules().values():
+            module.eval()
+        return self
+
+    def save(self, path: Path, meta: dict[str, Any]) -> str:
+        config = {"model": self.config.to_dict(), "range_image": None if self.range_image is None else vars(self.range_image)}
+        return save_checkpoint(path, self.modules(), config, {**meta, "encoder_digest": self.encoder_digest})
+
+
+def tensor_digest(module: torch.nn.Module) -> str:
+    """SHA-256 over a module's state (names, shapes, dtypes, bytes) in key order."""
+    digest = hashlib.sha256()
+    for name, tensor in sorted(module.state_dict().items()):
+        t = tensor.detach().cpu().contiguous()
+        digest.update(f"{name}|{tuple(t.shape)}|{t.dtype}\n".encode())
+        digest.update(t.numpy().tobytes() if t.dtype != torch.bfloat16 else t.float().numpy().tobytes())
+    return digest.hexdigest()
+
+
+def load_learned(path: Path) -> LearnedOdometry:
+    """A checkpoint written by ``LearnedOdometry.save``, loaded safely; InputError when it is not one."""
+    checkpoint = load_checkpoint(path)
+    try:
+        config = ModelConfig.from_dict(checkpoint.config["model"])
+        image = checkpoint.config.get("range_image")
+        model = LearnedOdometry.create(config, RangeImageConfig(**image) if image else None)
+        checkpoint.restore(model.modules())
+    except (KeyError, TypeError, ValueError, RuntimeError) as err:
+        raise InputError(path, f"not an inaf-batch odometry checkpoint ({' '.join(str(err).split())[:160]})") from None
+    model.meta, model.sha256 = checkpoint.meta, checkpoint.sha256
+    return model.eval()
+
+
+@dataclass(frozen=True)
+class Prediction:
+    relative: Any  # (N, 4, 4) float64 numpy
+    correction: Any  # (N, 6)
+    z: Any  # (N, D) float32
+    weights: Any | None  # (N, W) float32 or None
+
+
+def predict_sequence(model: LearnedOdometry, icp_features: Any | None, dl_features: Any | None, base: Any | None,
+                     chunk: int = 256) -> Prediction:
+    """The net over one drive's consecutive pairs (numpy in, numpy out), the LSTM state carried
+    from pair to pair; ``chunk`` pairs per call bound the memory, not the result."""
+    import numpy as np
+
+    lengths = {len(a) for a in (icp_features, dl_features, base) if a is not None}
+    if len(lengths) != 1:
+        raise ValueError(f"inputs of different lengths: {sorted(lengths)}")
+    n = lengths.pop()
+    outputs: list[Any] = []
+    state = None
+
+    def part(a: Any | None, start: int, dtype: torch.dtype) -> torch.Tensor | None:
+        return None if a is None else torch.as_tensor(np.array(a[start : start + chunk]), dtype=dtype).unsqueeze(0)
+
+    with torch.inference_mode():
+        for start in range(0, n, chunk):
+            out = model.net(part(icp_features, start, torch.float32), part(dl_features, start, torch.float32),
+                            part(base, start, torch.float64) if model.config.base == "icp" else None, state)
+            state = out.state
+            outputs.append(out)
+    if not outputs:
+        empty = np.zeros((0, 4, 4))
+        return Prediction(empty, np.zeros((0, 6)), np.zeros((0, model.config.fusion_dim), np.float32), None)
+    cat = lambda name: torch.cat([getattr(o, name)[0] for o in outputs]).numpy()  # noqa: E731
+    weights = None if outputs[0].weights is None else cat("weights").astype(np.float32)
+    return Prediction(cat("relative").astype(np.float64), cat("correction").astype(np.float64), cat("z").astype(np.float32), weights)

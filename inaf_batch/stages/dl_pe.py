@@ -1,0 +1,137 @@
+"""dl_pe: theta_DL of every scan pair from the DL-PE range-image CNN of a trained checkpoint.
+Its key holds the digest of the encoder's tensors, so new weights recompute it."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from inaf_batch.cache import CacheEntry
+from inaf_batch.dag import Stage, StageContext, register
+from inaf_batch.errors import ConfigError
+from inaf_batch.schemas import load_schema
+
+
+@dataclass(frozen=True)
+class DlPeConfig:
+    weights: str = "dl_pe"  # a shipped checkpoint's name or a .pt path
+    batch_size: int = 16  # image pairs per CNN call
+
+    def __post_init__(self) -> None:
+        if self.batch_size < 1:
+            raise ValueError("batch_size must be at least 1")
+
+
+@lru_cache(maxsize=8)
+def _load(path: Path, mtime_ns: int):  # noqa: ANN202 - a LearnedOdometry, imported lazily with torch
+    from inaf_batch.nn.bundle import load_learned
+
+    return load_learned(path)
+
+
+def load_model(weights: str):  # noqa: ANN201
+    """The checkpoint a config names, loaded once per process (and again when the file changes)."""
+    from inaf_batch.weights import resolve
+
+    path = resolve(weights).resolve()
+    return _load(path, path.stat().st_mtime_ns)
+
+
+def encoder_key(config: DlPeConfig) -> str:
+    model = load_model(config.weights)
+    if model.encoder is None:
+        raise ConfigError(f"weights '{config.weights}'", "this checkpoint has no DL-PE range-image encoder")
+    return str(model.encoder_digest)
+
+
+def iter_images(entry: CacheEntry, shape: tuple[int, int, int]) -> Iterator[tuple[int, float, np.ndarray]]:
+    """(frame, stamp, (8, H, W) float16 image) per scan, a row group at a time."""
+    size = int(np.prod(shape))
+    for batch in entry.iter_batches(columns=["frame", "stamp", "image"], batch_size=16):
+        frames = batch.column("frame").to_numpy()
+        stamps = batch.column("stamp").to_numpy()
+        column = batch.column("image")
+        values = column.flatten().to_numpy(zero_copy_only=False).reshape(-1, size)
+        for row in range(batch.num_rows):
+            yield int(frames[row]), float(stamps[row]), values[row].reshape(shape)
+
+
+def check_images(model, meta: dict, weights: str) -> tuple[int, int, int]:  # noqa: ANN001
+    """The cached images' shape, refused when they are not the images the encoder was trained on."""
+    import dataclasses
+
+    made, trained = meta.get("range_image"), dataclasses.asdict(model.range_image)
+    if made != trained:
+        raise ConfigError(f"weights '{weights}'", f"trained on range images {trained}, but the range_image stage made {made}; "
+                                                  "set [range_image] to the checkpoint's values")
+    return tuple(meta["shape"])  # type: ignore[return-value]
+
+
+def compute(ctx: StageContext) -> None:
+    import torch
+
+    from inaf_batch.geometry.range_image import stack_pair
+
+    model = load_model(ctx.config.weights)
+    images = ctx.inputs["range_image"]
+    shape = check_images(model, images.meta, ctx.config.weights)
+    frames: list[int] = []
+    stamps: list[float] = []
+    thetas: list[np.ndarray | None] = []
+    pairs: list[np.ndarray] = []
+    previous = None
+
+    def flush() -> None:
+        if pairs:
+            with torch.inference_mode():
+                out = model.encoder(torch.from_numpy(np.stack(pairs)).float())
+            thetas.extend(out.numpy().astype(np.float32))
+            pairs.clear()
+
+    for frame, stamp, image in ctx.progress(iter_images(images, shape), images.rows, "dl_pe"):
+        frames.append(frame)
+        stamps.append(stamp)
+        if previous is None:
+            thetas.append(None)
+        else:
+            pairs.append(stack_pair(previous, image))
+            if len(pairs) == ctx.config.batch_size:
+                flush()
+        previous = image
+    flush()
+    dim = model.config.dl_dim
+    valid = [t for t in thetas if t is not None]
+    offsets = np.zeros(len(thetas) + 1, dtype=np.int32)
+    np.cumsum([0 if t is None else dim for t in thetas], out=offsets[1:])
+    mask = pa.array([t is None for t in thetas])
+    values = pa.array(np.concatenate(valid) if valid else np.zeros(0, np.float32), type=pa.float32())
+    ctx.output.write_table(
+        pa.table(
+            {
+                "frame": pa.array(frames, type=pa.int32()),
+                "stamp": pa.array(stamps, type=pa.float64()),
+                "theta": pa.ListArray.from_arrays(pa.array(offsets), values, mask=mask),
+            },
+            schema=load_schema("dl_features").arrow,
+        )
+    )
+    ctx.output.meta.update({"encoder_digest": model.encoder_digest, "weights_sha256": model.sha256, "dim": dim})
+
+
+STAGE = register(
+    Stage(
+        name="dl_pe",
+        version=1,
+        inputs=("range_image",),
+        config_type=DlPeConfig,
+        schema="dl_features",
+        compute=compute,
+        key_extra=encoder_key,
+        doc="theta_DL of every scan pair from the DL-PE range-image CNN",
+    )
+)

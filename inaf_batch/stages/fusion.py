@@ -1,0 +1,131 @@
+"""fusion: the learned model over the drive, pair after pair: branch encoders, fusion, the LSTM
+head's correction of the base motion (ICP's, or none for the image-only model). Its table keeps
+the fused features, the fusion weights and the predicted motions. Its key holds the checkpoint's
+digest, so new weights recompute it (and only it, and what follows)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+
+from inaf_batch.cache import CacheEntry
+from inaf_batch.dag import Stage, StageContext, register
+from inaf_batch.errors import ConfigError
+from inaf_batch.schemas import load_schema
+from inaf_batch.stages.dl_pe import load_model
+from inaf_batch.stages.tables import fixed_column, fixed_values, poses_column
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    weights: str = "direct"  # a shipped checkpoint's name or a .pt path
+
+
+def weights_key(config: FusionConfig) -> str:
+    return load_model(config.weights).sha256
+
+
+def registration_inputs(entry: CacheEntry) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """frames, stamps, ICP relative motions (N, 4, 4) and the ICP-QE feature vectors (N, 18)."""
+    from inaf_batch.nn.features import icp_features
+
+    table = entry.read_table()
+    features = icp_features(
+        fixed_values(table, "dual_quaternion", 8),
+        table.column("fitness").to_numpy(),
+        table.column("inlier_rmse").to_numpy(),
+        table.column("correspondences").to_numpy(),
+        fixed_values(table, "eigenvalues", 6),
+        table.column("iterations").to_numpy(),
+    )
+    return table.column("frame").to_numpy(), table.column("stamp").to_numpy(), poses_column(table, "relative"), features
+
+
+def dl_inputs(entry: CacheEntry, dim: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """frames, stamps and theta_DL (N, dim); the first scan's row (no previous scan) is zeros."""
+    table = entry.read_table()
+    theta = table.column("theta").combine_chunks()
+    values = np.zeros((table.num_rows, dim), dtype=np.float32)
+    valid = ~np.asarray(theta.is_null().to_numpy(zero_copy_only=False))
+    values[valid] = theta.drop_null().flatten().to_numpy().reshape(-1, dim)
+    return table.column("frame").to_numpy(), table.column("stamp").to_numpy(), values
+
+
+def _needed(ctx: StageContext, name: str, why: str) -> CacheEntry:
+    entry = ctx.inputs.get(name)
+    if entry is None:
+        raise ConfigError(f"weights '{ctx.config.weights}'", f"{why}: add the '{name}' stage to the pipeline before 'fusion'")
+    return entry
+
+
+def compute(ctx: StageContext) -> None:
+    from inaf_batch.nn.bundle import predict_sequence
+
+    model = load_model(ctx.config.weights)
+    config = model.config
+    frames = stamps = base = icp = dl = None
+    if "icp" in config.branches or config.base == "icp":
+        frames, stamps, base, icp = registration_inputs(_needed(ctx, "icp_qe", "this model reads the ICP-QE branch"))
+    if "dl" in config.branches:
+        entry = _needed(ctx, "dl_pe", "this model reads the DL-PE branch")
+        if entry.meta.get("encoder_digest") != model.encoder_digest:
+            raise ConfigError(f"weights '{ctx.config.weights}'", "the dl_pe stage ran another encoder than this checkpoint's: "
+                                                                "give [dl_pe] and [fusion] the same weights")
+        dl_frames, dl_stamps, dl = dl_inputs(entry, config.dl_dim)
+        if frames is not None and not np.array_equal(frames, dl_frames):
+            raise ConfigError("pipeline", "icp_qe and dl_pe cover different frames")
+        frames, stamps = dl_frames, dl_stamps
+    assert frames is not None and stamps is not None
+    n = len(frames)
+    pairs = slice(1, n)  # pair t is (scan t-1, scan t); scan 0 has no motion
+    prediction = predict_sequence(model, None if icp is None else icp[pairs], None if dl is None else dl[pairs],
+                                  None if base is None else base[pairs])
+    relative = np.tile(np.eye(4), (n, 1, 1))
+    relative[pairs] = prediction.relative
+    correction = np.zeros((n, 6))
+    correction[pairs] = prediction.correction
+    ctx.output.write_table(_table(frames, stamps, prediction, relative, correction))
+    ctx.output.meta.update({"weights_sha256": model.sha256, "model": config.to_dict(),
+                            "base": config.base, "branches": list(config.branches)})
+
+
+def _optional_rows(rows: np.ndarray | None, n: int) -> pa.ListArray:
+    """Per-scan float32 lists with a null first row (scan 0 has no pair)."""
+    if rows is None:
+        return pa.nulls(n, type=pa.list_(pa.float32()))
+    width = rows.shape[1]
+    offsets = np.concatenate([[0], np.arange(n) * width]).astype(np.int32)  # row 0 empty (and null)
+    return pa.ListArray.from_arrays(pa.array(offsets), pa.array(rows.reshape(-1), type=pa.float32()),
+                                    mask=pa.array(np.arange(n) == 0))
+
+
+def _table(frames: np.ndarray, stamps: np.ndarray, prediction, relative: np.ndarray, correction: np.ndarray) -> pa.Table:  # noqa: ANN001
+    n = len(frames)
+    return pa.table(
+        {
+            "frame": pa.array(frames, type=pa.int32()),
+            "stamp": pa.array(stamps, type=pa.float64()),
+            "z": _optional_rows(prediction.z, n),
+            "weights": _optional_rows(prediction.weights, n) if prediction.weights is not None else pa.nulls(n, type=pa.list_(pa.float32())),
+            "correction": fixed_column(correction, 6),
+            "relative": fixed_column(relative, 16),
+        },
+        schema=load_schema("fusion").arrow,
+    )
+
+
+STAGE = register(
+    Stage(
+        name="fusion",
+        version=1,
+        inputs=(),
+        optional_inputs=("icp_qe", "dl_pe"),
+        config_type=FusionConfig,
+        schema="fusion",
+        compute=compute,
+        key_extra=weights_key,
+        doc="learned odometry: branch encoders, fusion and the LSTM head's correction",
+    )
+)

@@ -1,0 +1,346 @@
+"""Training the learned pipelines on drives with ground truth (the simulator's KITTI sequences).
+
+Per drive, the `features` pipeline caches ICP-QE registrations and range images through the
+stage cache; the targets are the ground-truth motions in the LiDAR frame. Samples are
+non-overlapping windows of consecutive scan pairs (so the 80/20 split shares no pair between
+training and validation), trained with the paper's loss.
+
+The three recipes:
+
+- ``icp_qe``: ICP-QE encoder -> LSTM head correcting ICP's motion.
+- ``dl_pe``: the range-image CNN and the LSTM head end to end, predicting the whole motion from
+  image pairs (no ICP); the head starts from the training set's mean motion.
+- ``direct``: ICP-QE encoder and theta_DL of a trained DL-PE encoder (frozen: its features are
+  computed once), fused by concatenation, LSTM head correcting ICP's motion. Freezing the CNN is
+  what makes fusion training minutes instead of hours on two cores."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from inaf_batch import dag
+from inaf_batch.errors import ConfigError, InputError
+from inaf_batch.geometry import se3
+from inaf_batch.geometry.range_image import RangeImageConfig, stack_pair
+from inaf_batch.nn.bundle import LearnedOdometry, load_learned
+from inaf_batch.nn.features import ICP_FEATURES
+from inaf_batch.nn.losses import pose_errors, pose_loss
+from inaf_batch.nn.model import ModelConfig
+from inaf_batch.nn.pose import vector_from_se3
+from inaf_batch.train.trainer import TrainConfig, TrainResult, train
+
+RECIPES = ("icp_qe", "dl_pe", "direct")
+
+
+@dataclass(frozen=True)
+class RecipeConfig:
+    """What the loss and the samples look like (the model's size is in ModelConfig)."""
+
+    window: int = 16  # consecutive scan pairs per sample
+    alpha: float = 0.8  # (1 - alpha) MAE + alpha MSE
+    rotation_weight: float = 20.0  # lambda: metres per radian in the loss
+
+
+@dataclass
+class Drive:
+    """One drive's training material, a row per scan (row t: the pair t-1, t; row 0 unused)."""
+
+    name: str
+    icp_features: np.ndarray  # (N, 18) float32
+    icp_relative: np.ndarray  # (N, 4, 4)
+    target: np.ndarray  # (N, 4, 4) ground-truth motion in the LiDAR frame
+    images: np.ndarray | None = None  # (N, 8, H, W) float16
+
+
+def parse_sequences(text: str) -> list[str]:
+    """'00-08', '09,10' or '00-02,05' -> two-digit sequence names."""
+    out: list[str] = []
+    for part in (p.strip() for p in text.split(",") if p.strip()):
+        low, _, high = part.partition("-")
+        try:
+            a, b = int(low), int(high or low)
+        except ValueError:
+            raise ConfigError("--train", f"'{text}' is not a list of sequences like 00-08 or 09,10") from None
+        out.extend(f"{i:02d}" for i in range(a, b + 1))
+    if not out:
+        raise ConfigError("--train", "no sequences given")
+    return out
+
+
+def lidar_motions(gt_poses: np.ndarray, sensor_to_gt: np.ndarray) -> np.ndarray:
+    """Ground-truth motions T_{t-1,t} of the sensor (row 0 identity) from poses in the GT frame."""
+    lidar = np.linalg.inv(sensor_to_gt) @ gt_poses @ sensor_to_gt
+    motions = np.tile(np.eye(4), (len(lidar), 1, 1))
+    motions[1:] = se3.inverse(lidar[:-1]) @ lidar[1:]
+    return motions
+
+
+def load_drive(root: Path, sequence: str, cache_dir: Path | None, with_images: bool, frames: str | None = None,
+               progress: dag.ProgressFn = dag.no_progress) -> Drive:
+    """A drive's features through the stage cache (computed once, then read back)."""
+    from inaf_batch.api import plan_run
+    from inaf_batch.stages.dl_pe import iter_images
+    from inaf_batch.stages.fusion import registration_inputs
+    from inaf_batch.stages.tables import poses_column
+
+    planned, source, store, _ = plan_run(root, sequence=sequence, pipeline="features", cache_dir=cache_dir, frames=frames)
+    until = "range_image" if with_images else "icp_qe"
+    _, entries = dag.run(planned, source, store, dag.Selection(until=until), progress=progress)
+    scans = entries["ingest"]
+    gt = scans.read_table(columns=["gt_pose"])
+    if gt.column("gt_pose").null_count:
+        raise InputError(f"{root} sequence {sequence}", "training needs ground truth for every scan")
+    target = lidar_motions(poses_column(gt, "gt_pose"), np.asarray(scans.meta["sensor_to_gt"]).reshape(4, 4))
+    _, _, relative, features = registration_inputs(entries["icp_qe"])
+    images = None
+    if with_images:
+        shape = tuple(entries["range_image"].meta["shape"])
+        images = np.stack([image for _, _, image in iter_images(entries["range_image"], shape)])
+    return Drive(sequence, np.array(features), np.array(relative), target, images)
+
+
+def range_image_settings() -> RangeImageConfig:
+    """The range images the features pipeline makes (what a DL-PE model is trained on)."""
+    from inaf_batch.config import build_section, load_pipeline
+
+    pipeline = load_pipeline("features")
+    return build_section("range_image", RangeImageConfig, pipeline.sections.get("range_image", {}), {})
+
+
+class WindowDataset(Dataset):
+    """Non-overlapping windows of ``window`` consecutive pairs of each drive (a drive's tail
+    shorter than a window is left out)."""
+
+    def __init__(self, drives: Sequence[Drive], window: int, dl_features: Sequence[np.ndarray] | None = None,
+                 with_images: bool = False) -> None:
+        self.drives, self.window, self.dl, self.with_images = list(drives), window, dl_features, with_images
+        self.index = [(d, start) for d, drive in enumerate(self.drives) for start in range(1, len(drive.target) - window + 1, window)]
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        d, start = self.index[i]
+        drive, rows = self.drives[d], slice(start, start + self.window)
+        item = {
+            "icp": torch.from_numpy(drive.icp_features[rows]),
+            "base": torch.from_numpy(drive.icp_relative[rows]),
+            "target": torch.from_numpy(drive.target[rows]),
+        }
+        if self.dl is not None:
+            item["dl"] = torch.from_numpy(self.dl[d][rows])
+        if self.with_images:
+            assert drive.images is not None
+            item["images"] = torch.from_numpy(drive.images[start - 1 : start + self.window])  # one more: the first pair's previous
+        return item
+
+
+class Trainable(torch.nn.Module):
+    """The modules a recipe trains, as one module for the training loop."""
+
+    def __init__(self, model: LearnedOdometry, train_encoder: bool) -> None:
+        super().__init__()
+        self.model = model
+        self.net = model.net
+        self.encoder = model.encoder if train_encoder else None
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        config = self.model.config
+        dl = batch.get("dl")
+        if self.encoder is not None:
+            images = batch["images"].float()  # (B, T+1, 8, H, W)
+            pairs = torch.cat([images[:, :-1], images[:, 1:]], dim=2)  # (B, T, 16, H, W), previous first
+            b, t = pairs.shape[:2]
+            dl = self.encoder(pairs.flatten(0, 1)).view(b, t, -1)
+        base = batch["base"] if config.base == "icp" else None
+        return self.net(batch["icp"], dl, base).relative.to(batch["target"].dtype)
+
+
+def _stats(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return values.mean(axis=0), values.std(axis=0)
+
+
+def image_channel_stats(drives: Sequence[Drive], samples: int = 64) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and deviation of each of the 8 channels over valid pixels of a few images, repeated
+    for the stacked pair (16 channels)."""
+    rng = np.random.default_rng(0)
+    picks = [(d, int(i)) for d, drive in enumerate(drives) for i in rng.choice(len(drive.target), min(samples, len(drive.target)), replace=False)]
+    values = np.concatenate([drives[d].images[i].reshape(8, -1).T for d, i in picks]).astype(np.float64)  # type: ignore[index]
+    values = values[values[:, 7] > 0]
+    mean, std = values.mean(axis=0), values.std(axis=0)
+    return np.concatenate([mean, mean]), np.concatenate([std, std])
+
+
+def mean_motion(drives: Sequence[Drive]) -> np.ndarray:
+    motions = np.concatenate([d.target[1:] for d in drives])
+    return vector_from_se3(torch.from_numpy(motions)).mean(dim=0).numpy()
+
+
+def model_config(recipe: str, params: dict[str, Any] | None = None) -> ModelConfig:
+    """The architecture of a recipe, with a search's depth and activation when given."""
+    params = params or {}
+    depth, activation = int(params.get("depth", 2)), str(params.get("activation", "relu"))
+    common = dict(icp_in_dim=ICP_FEATURES, icp_depth=depth, fusion_depth=max(1, depth - 1), activation=activation,
+                  range_width=16, range_blocks=3, dl_dim=64, lstm_hidden=128)
+    if recipe == "icp_qe":
+        return ModelConfig(branches=("icp",), fusion="single", base="icp", **common)
+    if recipe == "dl_pe":
+        return ModelConfig(branches=("dl",), fusion="single", base="identity", **common)
+    if recipe == "direct":
+        return ModelConfig(branches=("icp", "dl"), fusion="direct", base="icp", **common)
+    raise ConfigError("--pipeline", f"no training recipe for '{recipe}' (recipes: {', '.join(RECIPES)})")
+
+
+def build_model(recipe: str, drives: Sequence[Drive], params: dict[str, Any] | None = None,
+                encoder_from: LearnedOdometry | None = None) -> LearnedOdometry:
+    """A fresh model for a recipe, its input normalisation set from the training drives."""
+    config = model_config(recipe, params)
+    image = range_image_settings() if "dl" in config.branches else None
+    if encoder_from is not None and encoder_from.range_image is not None:
+        image = encoder_from.range_image
+    model = LearnedOdometry.create(config, image)
+    if model.net.icp_encoder is not None:
+        mean, std = _stats(np.concatenate([d.icp_features[1:] for d in drives]))
+        model.net.icp_encoder.set_input_stats(torch.from_numpy(mean), torch.from_numpy(std))
+    if recipe == "dl_pe":
+        assert model.encoder is not None
+        mean, std = image_channel_stats(drives)
+        model.encoder.set_input_stats(torch.from_numpy(mean).float(), torch.from_numpy(std).float())
+        model.net.head.set_output_bias(torch.from_numpy(mean_motion(drives)).float())
+    if recipe == "direct":
+        if encoder_from is None or encoder_from.encoder is None:
+            raise ConfigError("--encoder", "direct fusion needs a trained DL-PE checkpoint for its image encoder")
+        assert model.encoder is not None
+        model.encoder.load_state_dict(encoder_from.encoder.state_dict())
+        model.encoder.requires_grad_(False)
+    return model
+
+
+def encoder_features(model: LearnedOdometry, drives: Sequence[Drive], batch: int = 32) -> list[np.ndarray]:
+    """theta_DL of every pair of every drive (row 0 zeros), with the model's frozen encoder."""
+    assert model.encoder is not None
+    model.encoder.eval()
+    out = []
+    for drive in drives:
+        assert drive.images is not None
+        theta = np.zeros((len(drive.images), model.config.dl_dim), dtype=np.float32)
+        with torch.inference_mode():
+            for start in range(1, len(drive.images), batch):
+                stop = min(start + batch, len(drive.images))
+                pairs = np.stack([stack_pair(drive.images[i - 1], drive.images[i]) for i in range(start, stop)])
+                theta[start:stop] = model.encoder(torch.from_numpy(pairs).float()).numpy()
+        out.append(theta)
+    return out
+
+
+def make_loss(recipe: RecipeConfig) -> Callable[[torch.nn.Module, dict[str, torch.Tensor]], torch.Tensor]:
+    def loss_fn(module: torch.nn.Module, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        return pose_loss(module(batch), batch["target"], alpha=recipe.alpha, lam=recipe.rotation_weight)
+
+    return loss_fn
+
+
+@dataclass(frozen=True)
+class TrainedPipeline:
+    checkpoint: Path
+    result: TrainResult
+    validation: dict[str, float]  # per-pair errors of the best model on the validation windows
+
+
+def prepare(recipe: str, data: Path, sequences: Iterable[str], cache_dir: Path | None, frames: str | None,
+            window: int, encoder_from: LearnedOdometry | None,
+            progress: dag.ProgressFn = dag.no_progress) -> tuple[list[Drive], WindowDataset, list[np.ndarray] | None]:
+    with_images = recipe in ("dl_pe", "direct")
+    drives = [load_drive(data, s, cache_dir, with_images, frames, progress) for s in sequences]
+    dl = None
+    if recipe == "direct":
+        assert encoder_from is not None
+        dl = encoder_features(encoder_from, drives)
+    return drives, WindowDataset(drives, window, dl, with_images=recipe == "dl_pe"), dl
+
+
+def train_pipeline(recipe: str, data: Path, sequences: Sequence[str], out: Path, *, cache_dir: Path | None = None,
+                   frames: str | None = None, train_config: TrainConfig = TrainConfig(),
+                   recipe_config: RecipeConfig = RecipeConfig(), encoder: Path | None = None, params: dict[str, Any] | None = None,
+                   resume: bool = True, progress: bool = True, stage_progress: dag.ProgressFn = dag.no_progress) -> TrainedPipeline:
+    """Train one recipe into ``out`` (``out/NAME.pt`` is the best checkpoint, in the format the
+    stages load); resumable after an interruption."""
+    out.mkdir(parents=True, exist_ok=True)
+    encoder_from = load_learned(encoder) if encoder is not None else None
+    drives, dataset, _ = prepare(recipe, data, sequences, cache_dir, frames, recipe_config.window, encoder_from, stage_progress)
+    if len(dataset) < 2:
+        raise InputError(data, f"too few frames for training: {len(dataset)} windows of {recipe_config.window} pairs")
+    model = build_model(recipe, drives, params, encoder_from)
+    trainable = Trainable(model, train_encoder=recipe == "dl_pe")
+    checkpoint = out / f"{recipe}.pt"
+    meta = {
+        "pipeline": recipe,
+        "train_sequences": list(sequences),
+        "frames": frames,
+        "windows": len(dataset),
+        "train": train_config.to_dict(),
+        "recipe": dataclasses.asdict(recipe_config),
+        "encoder_from": None if encoder_from is None else encoder_from.sha256,
+    }
+
+    def save_best(path: Path) -> None:
+        model.save(path, meta)
+
+    result = train(trainable, dataset, make_loss(recipe_config), train_config, out, resume=resume, progress=progress,
+                   describe={"title": f"{recipe}: {', '.join(sequences)}"}, save_best=save_best)
+    shutil.copyfile(result.checkpoint, checkpoint)
+    best = load_learned(checkpoint)
+    validation = validation_errors(best, recipe, dataset, out, recipe_config)
+    (out / "validation.json").write_text(json.dumps(validation, indent=2))
+    return TrainedPipeline(checkpoint, result, validation)
+
+
+def validation_errors(model: LearnedOdometry, recipe: str, dataset: WindowDataset, out: Path, recipe_config: RecipeConfig) -> dict[str, float]:
+    """Per-pair translation (m) and rotation (deg) errors of the model and of ICP alone on the
+    validation windows (the split the training wrote)."""
+    split = json.loads((out / "split.json").read_text())
+    module = Trainable(model, train_encoder=recipe == "dl_pe").eval()
+    errors_model, errors_icp = [], []
+    with torch.inference_mode():
+        for i in split["val"]:
+            item = {k: v.unsqueeze(0) for k, v in dataset[int(i)].items()}
+            errors_model.append([e.numpy().ravel() for e in pose_errors(module(item), item["target"])])
+            errors_icp.append([e.numpy().ravel() for e in pose_errors(item["base"], item["target"])])
+
+    def mean(errors: list, k: int, scale: float = 1.0) -> float:
+        return float(np.mean(np.concatenate([e[k] for e in errors])) * scale)
+
+    return {
+        "pairs": int(sum(len(e[0]) for e in errors_model)),
+        "model_translation_m": mean(errors_model, 0),
+        "model_rotation_deg": mean(errors_model, 1, 180 / np.pi),
+        "icp_translation_m": mean(errors_icp, 0),
+        "icp_rotation_deg": mean(errors_icp, 1, 180 / np.pi),
+    }
+
+
+def tune_pipeline(recipe: str, data: Path, sequences: str, out: Path, *, cache_dir: Path | None = None, frames: str | None = None,
+                  recipe_config: RecipeConfig = RecipeConfig(), encoder: Path | None = None, trials: int = 12, epochs: int = 27,
+                  seed: int = 0, stage_progress: dag.ProgressFn = dag.no_progress) -> Any:
+    """Hyperband over batch size, learning rate, depth and activation for one recipe."""
+    from inaf_batch.train.tune import SearchSpace, tune
+
+    encoder_from = load_learned(encoder) if encoder is not None else None
+    drives, dataset, _ = prepare(recipe, data, parse_sequences(sequences), cache_dir, frames, recipe_config.window, encoder_from, stage_progress)
+
+    def build(params: dict[str, Any]) -> tuple[torch.nn.Module, Callable]:
+        model = build_model(recipe, drives, params, encoder_from)
+        return Trainable(model, train_encoder=recipe == "dl_pe"), make_loss(recipe_config)
+
+    out.mkdir(parents=True, exist_ok=True)
+    return tune(build, dataset, SearchSpace(), TrainConfig(seed=seed), out, trials=trials, max_epochs=epochs, seed=seed)

@@ -1,0 +1,159 @@
+"""The learned pipelines end to end on a small simulated drive: features cached by the stages,
+a short training that lowers the validation loss, the checkpoint used by the dl_pe, fusion and
+odometry stages, an untrained head falling back to ICP exactly, weights in the cache key, and
+unsafe or mismatched checkpoints refused with one line."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+import torch
+
+import inaf_batch
+from inaf_batch.errors import ConfigError, InputError
+from inaf_batch.nn.bundle import LearnedOdometry, load_learned
+from inaf_batch.simulate import simulate
+from inaf_batch.stages.tables import poses_column
+from inaf_batch.train.odometry import RecipeConfig, build_model, load_drive, model_config, parse_sequences, train_pipeline
+from inaf_batch.train.trainer import TrainConfig
+
+FRAMES = 48
+WINDOW = 4
+
+
+@pytest.fixture(scope="module")
+def drive_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sim")
+    for sequence, seed in (("00", 1), ("01", 2)):
+        simulate("kitti:07", root, frames=f"0:{FRAMES}", fmt="kitti", seed=seed, sequence=sequence)
+    return root
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("cache")
+
+
+@pytest.fixture(scope="module")
+def trained(drive_root, cache, tmp_path_factory):
+    """dl_pe then direct, a few epochs each on both short drives."""
+    out = tmp_path_factory.mktemp("train")
+    config = TrainConfig(batch_size=4, max_epochs=4, patience=10, learning_rate=3e-4)
+    recipe = RecipeConfig(window=WINDOW)
+    dl = train_pipeline("dl_pe", drive_root, ["00", "01"], out / "dl_pe", cache_dir=cache, train_config=config, recipe_config=recipe, progress=False)
+    direct = train_pipeline("direct", drive_root, ["00", "01"], out / "direct", cache_dir=cache, train_config=config, recipe_config=recipe,
+                            encoder=dl.checkpoint, progress=False)
+    return dl, direct
+
+
+def test_sequences_are_parsed():
+    assert parse_sequences("00-02,05") == ["00", "01", "02", "05"]
+    assert parse_sequences("9") == ["09"]
+    with pytest.raises(ConfigError):
+        parse_sequences("zero-eight")
+
+
+def test_training_lowers_the_validation_loss(trained):
+    for run in trained:
+        history = run.result.history
+        assert run.result.best_val_loss < history[0]["val_loss"] or run.result.best_epoch == 1
+        assert min(h["val_loss"] for h in history) < history[0]["val_loss"] * 1.0001
+        assert run.checkpoint.is_file() and (run.checkpoint.parent / "loss_curve.png").is_file()
+    dl, _ = trained
+    # the image-only model learns the motion from scratch: far better than its mean-motion start
+    assert dl.result.best_val_loss < dl.result.history[0]["train_loss"]
+
+
+def test_targets_are_lidar_frame_motions(drive_root, cache):
+    drive = load_drive(drive_root, "00", cache, with_images=True)
+    assert drive.images is not None and drive.images.shape == (FRAMES, 8, 64, 360)
+    step = np.linalg.norm(drive.target[1:, :3, 3], axis=1)
+    icp = np.linalg.norm(drive.icp_relative[1:, :3, 3], axis=1)
+    assert np.median(np.abs(step - icp)) < 0.05  # ICP agrees with the ground truth's steps
+    # against the poses file, by hand: LiDAR poses Tr^-1 P Tr, motions inv(L[t-1]) L[t]
+    from inaf_batch.sources.kitti import read_calib
+
+    rows = np.loadtxt(drive_root / "poses" / "00.txt").reshape(-1, 3, 4)
+    camera = np.tile(np.eye(4), (len(rows), 1, 1))
+    camera[:, :3] = rows
+    tr = read_calib(drive_root / "sequences" / "00" / "calib.txt")
+    lidar = np.linalg.inv(tr) @ camera @ tr
+    np.testing.assert_allclose(drive.target[1:], np.linalg.inv(lidar[:-1]) @ lidar[1:], atol=1e-6)  # the source re-orthonormalises
+
+
+def test_learned_pipelines_run_from_the_checkpoint(trained, drive_root, cache, tmp_path):
+    dl, direct = trained
+    for name, run in (("dl_pe", dl), ("direct", direct)):
+        weights = str(run.checkpoint)
+        result = inaf_batch.run(drive_root, sequence="00", pipeline=name, out=tmp_path / name, cache_dir=cache,
+                                overrides={"dl_pe.weights": weights, "fusion.weights": weights})
+        assert result.metrics is not None and np.isfinite(result.metrics["ate_rmse_m"])
+        stages = [r.name for r in result.records]
+        assert stages[-3:] == ["fusion", "odometry", "metrics"]
+    assert (tmp_path / "direct" / "trajectory_kitti.txt").is_file()
+
+
+def test_an_untrained_head_falls_back_to_icp_exactly(drive_root, cache, tmp_path):
+    drive = load_drive(drive_root, "00", cache, with_images=False)
+    model = build_model("icp_qe", [drive])  # zero-initialised output layer
+    path = tmp_path / "untrained.pt"
+    model.save(path, {"note": "untrained"})
+    result = inaf_batch.run(drive_root, sequence="00", pipeline="icp_qe", out=tmp_path / "out", cache_dir=cache,
+                            overrides={"fusion.weights": str(path)})
+    from inaf_batch.cache import CacheStore
+
+    store = CacheStore(cache)
+    keys = {r.name: r.key for r in result.records}
+    learned = poses_column(store.lookup("fusion", keys["fusion"]).read_table(), "relative")
+    icp = poses_column(store.lookup("icp_qe", keys["icp_qe"]).read_table(), "relative")
+    np.testing.assert_array_equal(learned, icp)
+
+
+def test_weights_are_part_of_the_key(trained, drive_root, cache):
+    dl, direct = trained
+    keys = {}
+    for label, run in (("dl", dl), ("direct", direct)):
+        planned, _, _, _ = inaf_batch.plan_run(drive_root, sequence="00", pipeline="direct", cache_dir=cache,
+                                               overrides={"dl_pe.weights": str(run.checkpoint), "fusion.weights": str(direct.checkpoint)})
+        keys[label] = {p.stage.name: p.key for p in planned}
+    assert keys["dl"]["icp_qe"] == keys["direct"]["icp_qe"] and keys["dl"]["range_image"] == keys["direct"]["range_image"]
+    # direct's encoder is dl_pe's, frozen: the same tensors give the same dl_pe key
+    assert keys["dl"]["dl_pe"] == keys["direct"]["dl_pe"]
+    assert load_learned(dl.checkpoint).encoder_digest == load_learned(direct.checkpoint).encoder_digest
+
+
+def test_mismatched_range_images_are_refused(trained, drive_root, cache, tmp_path):
+    _, direct = trained
+    weights = str(direct.checkpoint)
+    with pytest.raises(ConfigError, match="trained on range images"):
+        inaf_batch.run(drive_root, sequence="00", pipeline="direct", out=tmp_path / "o", cache_dir=cache,
+                       overrides={"dl_pe.weights": weights, "fusion.weights": weights, "range_image.width": 180})
+
+
+def test_an_unsafe_checkpoint_is_refused_with_one_line(drive_root, cache, tmp_path):
+    marker = tmp_path / "ran"
+
+    class Evil:
+        def __reduce__(self):
+            import os
+
+            return (os.system, (f"touch {marker}",))
+
+    path = tmp_path / "evil.pt"
+    path.write_bytes(pickle.dumps({"format": "inaf-batch-checkpoint", "state": Evil()}))
+    with pytest.raises(InputError) as err:
+        inaf_batch.run(drive_root, sequence="00", pipeline="icp_qe", out=tmp_path / "o", cache_dir=cache, overrides={"fusion.weights": str(path)})
+    assert "evil.pt" in str(err.value) and "\n" not in str(err.value)
+    assert not marker.exists()
+
+
+def test_model_configs_of_the_recipes():
+    assert model_config("icp_qe").branches == ("icp",) and model_config("icp_qe").base == "icp"
+    assert model_config("dl_pe").base == "identity"
+    assert model_config("direct").branches == ("icp", "dl")
+    model = LearnedOdometry.create(model_config("icp_qe"))
+    assert model.encoder is None and model.encoder_digest is None
+    out = model.net(torch.zeros(1, 3, 18), None, torch.eye(4, dtype=torch.float64).expand(1, 3, 4, 4))
+    assert torch.equal(out.relative, torch.eye(4, dtype=torch.float64).expand(1, 3, 4, 4))

@@ -273,17 +273,21 @@ def _encoder_path(recipe: str, encoder: Path | None) -> Path | None:
 @click.option("--patience", type=int, default=15, show_default=True)
 @click.option("--batch-size", type=int, default=16, show_default=True)
 @click.option("--lr", type=float, default=1e-3, show_default=True, help="Adam's learning rate (x0.9 every 10,000 steps).")
+@click.option("--rotation-weight", type=float, default=20.0, show_default=True, help="Lambda of the loss: metres per radian of rotation error.")
+@click.option("--chained-weight", type=float, default=1.0, show_default=True, help="Weight of the loss on the motions chained along each window (0: the paper's per-pair loss only).")
 @click.option("--restart", is_flag=True, help="Start over instead of resuming what --out holds.")
 @friendly_errors
 def train(data: Path, sequences: str, recipe: str, out: Path, encoder: Path | None, frames: str | None, window: int, seed: int,
-          cache_dir: Path | None, epochs: int, patience: int, batch_size: int, lr: float, restart: bool) -> None:
+          cache_dir: Path | None, epochs: int, patience: int, batch_size: int, lr: float, rotation_weight: float, chained_weight: float,
+          restart: bool) -> None:
     """Train a learned pipeline's weights on drives with ground truth; resumes when interrupted."""
     from inaf_batch.train.odometry import RecipeConfig, parse_sequences, train_pipeline
     from inaf_batch.train.trainer import TrainConfig
 
     config = TrainConfig(batch_size=batch_size, learning_rate=lr, max_epochs=epochs, patience=patience, seed=seed)
     trained = train_pipeline(recipe, data, parse_sequences(sequences), out, cache_dir=cache_dir, frames=frames, train_config=config,
-                             recipe_config=RecipeConfig(window=window), encoder=_encoder_path(recipe, encoder), resume=not restart,
+                             recipe_config=RecipeConfig(window=window, rotation_weight=rotation_weight, chained_weight=chained_weight),
+                             encoder=_encoder_path(recipe, encoder), resume=not restart,
                              progress=True, stage_progress=tqdm_progress)
     v, r = trained.validation, trained.result
     click.echo(f"best epoch {r.best_epoch} of {r.epochs_run} (validation loss {r.best_val_loss:.5f}){' - stopped early' if r.stopped_early else ''}")

@@ -157,3 +157,41 @@ def test_model_configs_of_the_recipes():
     assert model.encoder is None and model.encoder_digest is None
     out = model.net(torch.zeros(1, 3, 18), None, torch.eye(4, dtype=torch.float64).expand(1, 3, 4, 4))
     assert torch.equal(out.relative, torch.eye(4, dtype=torch.float64).expand(1, 3, 4, 4))
+
+
+def test_train_command_trains_resumes_and_reports(drive_root, cache, tmp_path):
+    from click.testing import CliRunner
+
+    from inaf_batch.cli import main
+
+    args = ["train", "--data", str(drive_root), "--train", "00", "--pipeline", "icp_qe", "--out", str(tmp_path / "t"),
+            "--cache-dir", str(cache), "--window", "4", "--epochs", "2", "--batch-size", "4"]
+    first = CliRunner().invoke(main, args)
+    assert first.exit_code == 0, first.output
+    assert "validation, per pair" in first.output and (tmp_path / "t" / "icp_qe.pt").is_file()
+    again = CliRunner().invoke(main, args[:-4] + ["--epochs", "3", "--batch-size", "4"])  # resumes: one more epoch
+    assert again.exit_code == 0, again.output
+    assert "of 3" in again.output
+
+
+def test_train_command_on_a_missing_sequence_is_one_line(drive_root, tmp_path):
+    from click.testing import CliRunner
+
+    from inaf_batch.cli import main
+
+    result = CliRunner().invoke(main, ["train", "--data", str(drive_root), "--train", "05", "--pipeline", "icp_qe", "--out", str(tmp_path / "t")])
+    assert result.exit_code == 2
+    assert "05" in result.output and len(result.output.strip().splitlines()) == 1
+
+
+def test_tune_command_runs_a_small_hyperband_search(drive_root, cache, tmp_path):
+    from click.testing import CliRunner
+
+    from inaf_batch.cli import main
+
+    out = tmp_path / "tune"
+    result = CliRunner().invoke(main, ["tune", "--data", str(drive_root), "--train", "00,01", "--pipeline", "icp_qe", "--out", str(out),
+                                       "--cache-dir", str(cache), "--window", "4", "--trials", "3", "--epochs", "3"])
+    assert result.exit_code == 0, result.output
+    assert "best of 3 trials" in result.output
+    assert (out / "tune.md").is_file() and (out / "tune.json").is_file()

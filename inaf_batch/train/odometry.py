@@ -49,6 +49,7 @@ class RecipeConfig:
     window: int = 16  # consecutive scan pairs per sample
     alpha: float = 0.8  # (1 - alpha) MAE + alpha MSE
     rotation_weight: float = 20.0  # lambda: metres per radian in the loss
+    chained_weight: float = 1.0  # weight of the same loss on the motions chained along the window
 
 
 @dataclass
@@ -181,9 +182,13 @@ def image_channel_stats(drives: Sequence[Drive], samples: int = 64) -> tuple[np.
     return np.concatenate([mean, mean]), np.concatenate([std, std])
 
 
-def mean_motion(drives: Sequence[Drive]) -> np.ndarray:
-    motions = np.concatenate([d.target[1:] for d in drives])
-    return vector_from_se3(torch.from_numpy(motions)).mean(dim=0).numpy()
+def motion_vectors(drives: Sequence[Drive], base: str) -> np.ndarray:
+    """(t, phi) of what the head must output on the training pairs: the ground-truth motion
+    (base identity) or ICP's residual inv(ICP) GT (base icp)."""
+    target = np.concatenate([d.target[1:] for d in drives])
+    if base == "icp":
+        target = se3.inverse(np.concatenate([d.icp_relative[1:] for d in drives])) @ target
+    return vector_from_se3(torch.from_numpy(target)).numpy()
 
 
 def model_config(recipe: str, params: dict[str, Any] | None = None) -> ModelConfig:
@@ -212,11 +217,13 @@ def build_model(recipe: str, drives: Sequence[Drive], params: dict[str, Any] | N
     if model.net.icp_encoder is not None:
         mean, std = _stats(np.concatenate([d.icp_features[1:] for d in drives]))
         model.net.icp_encoder.set_input_stats(torch.from_numpy(mean), torch.from_numpy(std))
+    outputs = motion_vectors(drives, config.base)
+    model.net.head.set_output_scale(torch.from_numpy(np.maximum(outputs.std(axis=0), 1e-6)).float())
     if recipe == "dl_pe":
         assert model.encoder is not None
         mean, std = image_channel_stats(drives)
         model.encoder.set_input_stats(torch.from_numpy(mean).float(), torch.from_numpy(std).float())
-        model.net.head.set_output_bias(torch.from_numpy(mean_motion(drives)).float())
+        model.net.head.set_output_bias(torch.from_numpy(outputs.mean(axis=0)).float())
     if recipe == "direct":
         if encoder_from is None or encoder_from.encoder is None:
             raise ConfigError("--encoder", "direct fusion needs a trained DL-PE checkpoint for its image encoder")
@@ -243,9 +250,26 @@ def encoder_features(model: LearnedOdometry, drives: Sequence[Drive], batch: int
     return out
 
 
+def chain(motions: torch.Tensor) -> torch.Tensor:
+    """(B, T, 4, 4) motions -> the poses they reach from the window's start, (B, T, 4, 4)."""
+    poses = [motions[:, 0]]
+    for t in range(1, motions.shape[1]):
+        poses.append(poses[-1] @ motions[:, t])
+    return torch.stack(poses, dim=1)
+
+
 def make_loss(recipe: RecipeConfig) -> Callable[[torch.nn.Module, dict[str, torch.Tensor]], torch.Tensor]:
+    """The paper's loss on each pair's motion, plus (``chained_weight``) the same loss on the
+    motions chained along the window. The per-pair loss alone barely sees a small constant bias
+    (0.004 degrees of yaw a pair is lost in 0.02 degrees of noise), yet a bias is what integrates
+    into drift; chained, it grows along the window while the noise averages out."""
+
     def loss_fn(module: torch.nn.Module, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        return pose_loss(module(batch), batch["target"], alpha=recipe.alpha, lam=recipe.rotation_weight)
+        pred, target = module(batch), batch["target"]
+        loss = pose_loss(pred, target, alpha=recipe.alpha, lam=recipe.rotation_weight)
+        if recipe.chained_weight:
+            loss = loss + recipe.chained_weight * pose_loss(chain(pred), chain(target), alpha=recipe.alpha, lam=recipe.rotation_weight)
+        return loss
 
     return loss_fn
 

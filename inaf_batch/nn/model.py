@@ -15,14 +15,14 @@ import torch
 from torch import Tensor, nn
 
 from inaf_batch.nn.encoders import ACTIVATIONS, IcpQeEncoder, RangeImageEncoder
-from inaf_batch.nn.fusion import DirectFusion, Fusion, SingleBranch
+from inaf_batch.nn.fusion import AttentionFusion, DirectFusion, Fusion, InafFusion, SingleBranch
 from inaf_batch.nn.head import LstmHead, LstmState
 from inaf_batch.nn.pose import apply_correction
 
 __all__ = ["BRANCHES", "FUSIONS", "ModelConfig", "NetOutput", "OdometryNet", "build_range_encoder", "count_parameters"]
 
 BRANCHES = ("icp", "dl")
-FUSIONS = ("direct", "single")
+FUSIONS = ("direct", "single", "attention", "inaf")
 BASES = ("icp", "identity")
 
 
@@ -30,8 +30,10 @@ BASES = ("icp", "identity")
 class ModelConfig:
     """Architecture of :class:`OdometryNet` (and of the range encoder whose output it takes).
 
-    ``branches``: which of "icp" / "dl" feed the fusion; ``fusion``: "direct" for both, "single"
-    for one. ``base``: what the head's correction is applied to, the ICP relative transform
+    ``branches``: which of "icp" / "dl" feed the fusion; ``fusion``: "direct", "attention" or
+    "inaf" for both, "single" for one. "attention" uses ``token_dim`` and ``attention_heads``;
+    "inaf" uses ``gate_hidden`` and ``error_dim`` (the alignment errors it is fed); both use
+    ``fusion_hidden`` / ``fusion_depth`` for their output MLP. ``base``: what the head's correction is applied to, the ICP relative transform
     ("icp") or the identity ("identity", a pure learned odometry). ``icp_in_dim`` defaults to the
     ICP-QE stage's columns: dual quaternion (8), fitness, inlier_rmse, correspondences,
     eigenvalues (6), iterations.
@@ -54,6 +56,10 @@ class ModelConfig:
     lstm_hidden: int = 128
     lstm_layers: int = 1
     base: str = "icp"
+    attention_heads: int = 4
+    token_dim: int = 64
+    gate_hidden: int = 32
+    error_dim: int = 3
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "branches", tuple(self.branches))
@@ -76,6 +82,9 @@ class ModelConfig:
                 raise ValueError(f"{f.name} must be an integer, got {v!r}")  # noqa: TRY004 - one error type for configs
             if v < (0 if f.name.endswith(("_depth", "_blocks")) else 1):
                 raise ValueError(f"{f.name} out of range: {v}")
+        if self.fusion == "attention" and self.token_dim % self.attention_heads != 0:
+            raise ValueError(f"token_dim ({self.token_dim}) must be a multiple of attention_heads "
+                             f"({self.attention_heads})")
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-safe dict (``branches`` as a list)."""
@@ -118,9 +127,11 @@ def build_range_encoder(config: ModelConfig) -> RangeImageEncoder:
 class OdometryNet(nn.Module):
     """ICP-QE encoder (if "icp" is a branch), fusion, LSTM head, correction of a base motion.
 
-    ``forward(icp_features (B,T,F) | None, dl_features (B,T,D) | None, base (B,T,4,4) | None)``:
-    features of the configured branches are required (others are ignored); ``base`` is required
-    for ``base="icp"`` and defaults to the identity for ``base="identity"``.
+    ``forward(icp_features (B,T,F) | None, dl_features (B,T,D) | None, base (B,T,4,4) | None,
+    state, errors (B,T,error_dim) | None)``: features of the configured branches are required
+    (others are ignored); ``base`` is required for ``base="icp"`` and defaults to the identity for
+    ``base="identity"``; ``errors`` (the alignment errors of the current pose estimate) are
+    required by the "inaf" fusion and ignored by the others.
     """
 
     def __init__(self, config: ModelConfig) -> None:
@@ -133,13 +144,19 @@ class OdometryNet(nn.Module):
         self.fusion: Fusion
         if c.fusion == "direct":
             self.fusion = DirectFusion(c.icp_dim, c.dl_dim, c.fusion_dim, c.fusion_hidden, c.fusion_depth, c.activation)
+        elif c.fusion == "attention":
+            self.fusion = AttentionFusion(c.icp_dim, c.dl_dim, c.fusion_dim, c.token_dim, c.attention_heads,
+                                          c.activation, hidden=c.fusion_hidden, depth=c.fusion_depth)
+        elif c.fusion == "inaf":
+            self.fusion = InafFusion(c.icp_dim, c.dl_dim, c.error_dim, c.fusion_dim, c.gate_hidden, c.activation,
+                                     hidden=c.fusion_hidden, depth=c.fusion_depth)
         else:
             dim = c.icp_dim if c.branches == ("icp",) else c.dl_dim
             self.fusion = SingleBranch(dim, c.fusion_dim, c.activation)
         self.head = LstmHead(c.fusion_dim, c.lstm_hidden, c.lstm_layers)
 
     def forward(self, icp_features: Tensor | None, dl_features: Tensor | None, base: Tensor | None = None,
-                state: LstmState | None = None) -> NetOutput:
+                state: LstmState | None = None, errors: Tensor | None = None) -> NetOutput:
         c = self.config
         theta_icp = theta_dl = None
         if "icp" in c.branches:
@@ -153,7 +170,10 @@ class OdometryNet(nn.Module):
             if dl_features.shape[-1] != c.dl_dim:
                 raise ValueError(f"dl_features have {dl_features.shape[-1]} values, expected {c.dl_dim}")
             theta_dl = dl_features
-        fused = self.fusion(theta_icp, theta_dl)
+        if isinstance(self.fusion, InafFusion):
+            fused = self.fusion(theta_icp, theta_dl, errors)
+        else:
+            fused = self.fusion(theta_icp, theta_dl)
         correction, new_state = self.head(fused.z, state)
         if base is None:
             if c.base != "identity":

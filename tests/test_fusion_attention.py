@@ -1,0 +1,257 @@
+"""AttentionFusion and InafFusion, and the model configs that use them."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from inaf_batch.nn.fusion import AttentionFusion, FusionOutput, InafFusion
+from inaf_batch.nn.model import ModelConfig, OdometryNet, count_parameters
+
+torch.set_num_threads(1)
+
+
+def small_config(**kw) -> ModelConfig:
+    base = {"icp_in_dim": 10, "icp_dim": 8, "icp_hidden": 16, "dl_dim": 12, "fusion_dim": 16, "fusion_hidden": 16,
+            "lstm_hidden": 16, "token_dim": 8, "attention_heads": 4, "gate_hidden": 8}
+    base.update(kw)
+    return ModelConfig(**base)
+
+
+def log_uniform_errors(*shape: int, low: float = -8.0, high: float = 0.0) -> torch.Tensor:
+    return torch.exp(torch.empty(*shape).uniform_(low, high))
+
+
+# --------------------------------------------------------------------------- attention
+
+
+@pytest.mark.parametrize("lead", [(3, 5), (4,)])
+def test_attention_shapes_and_weights_are_a_distribution(lead):
+    torch.manual_seed(0)
+    fusion = AttentionFusion(6, 5, out_dim=7, token_dim=8, heads=4, activation="gelu", hidden=9)
+    out = fusion(torch.randn(*lead, 6), torch.randn(*lead, 5))
+    assert isinstance(out, FusionOutput)
+    assert out.z.shape == (*lead, 7) and out.weights is not None and out.weights.shape == (*lead, 2)
+    assert (out.weights > 0).all() and (out.weights < 1).all()
+    torch.testing.assert_close(out.weights.sum(-1), torch.ones(lead))
+
+
+def test_attention_rows_match_mha_and_samples_are_independent():
+    torch.manual_seed(0)
+    fusion = AttentionFusion(6, 5, out_dim=7, token_dim=8, heads=4).eval()
+    a, b = torch.randn(2, 3, 6), torch.randn(2, 3, 5)
+    out = fusion(a, b)
+    one = fusion(a[1, 2], b[1, 2])  # a single (D,) sample gives the same as inside a batch
+    torch.testing.assert_close(one.z, out.z[1, 2])
+    torch.testing.assert_close(one.weights, out.weights[1, 2])
+    assert one.z.shape == (7,) and one.weights.shape == (2,)
+
+
+def test_attention_refuses_bad_inputs():
+    fusion = AttentionFusion(6, 5, token_dim=8, heads=4)
+    with pytest.raises(ValueError):
+        fusion(torch.randn(2, 6), None)
+    with pytest.raises(ValueError):
+        fusion(torch.randn(2, 6), torch.randn(3, 5))
+    with pytest.raises(ValueError):
+        fusion(torch.randn(2, 5), torch.randn(2, 5))
+    with pytest.raises(ValueError, match="multiple"):
+        AttentionFusion(6, 5, token_dim=10, heads=4)
+
+
+# --------------------------------------------------------------------------- INAF
+
+
+@pytest.mark.parametrize("lead", [(3, 5), (4,)])
+def test_inaf_shapes_weights_and_last_gate(lead):
+    torch.manual_seed(0)
+    fusion = InafFusion(6, 5, error_dim=3, out_dim=7, gate_hidden=8, hidden=9)
+    errors = log_uniform_errors(*lead, 3)
+    out = fusion(torch.randn(*lead, 6), torch.randn(*lead, 5), errors)
+    assert out.z.shape == (*lead, 7) and out.weights.shape == (*lead, 2)
+    gate = fusion.last_gate
+    assert gate is not None and gate.shape == (*lead, 11) and not gate.requires_grad
+    torch.testing.assert_close(out.weights[..., 0], gate[..., :6].mean(-1))
+    torch.testing.assert_close(out.weights[..., 1], gate[..., 6:].mean(-1))
+    torch.testing.assert_close(fusion.gate(errors), gate)  # gate() reads the stats the forward left
+
+
+def test_inaf_untrained_gate_passes_both_branches():
+    torch.manual_seed(0)
+    fusion = InafFusion(6, 5, gate_hidden=8)
+    errors = log_uniform_errors(50, 3)
+    fusion(torch.randn(50, 6), torch.randn(50, 5), errors)  # training mode: sets the statistics
+    w = fusion.eval().gate(errors)
+    assert (w > 0.8).all() and (w < 1).all()
+    torch.testing.assert_close(w.mean(), torch.sigmoid(torch.tensor(3.0)), atol=0.05, rtol=0)
+
+
+@pytest.mark.parametrize("train", [True, False])
+def test_inaf_gate_stays_in_open_interval_for_extreme_errors(train):
+    torch.manual_seed(0)
+    fusion = InafFusion(6, 5, gate_hidden=8)
+    fusion.train()
+    fusion(torch.randn(64, 6), torch.randn(64, 5), log_uniform_errors(64, 3))  # ordinary statistics
+    with torch.no_grad():  # a gate with large weights, whose logits saturate a plain sigmoid
+        for p in fusion.gate_parameters():
+            p.mul_(50.0)
+    fusion.train(train)
+    errors = torch.tensor([[1e-12] * 3, [1e6] * 3, [1e-12, 1e6, 1.0], [0.0, 1e6, 1e-12]])
+    out = fusion(torch.randn(4, 6), torch.randn(4, 5), errors)
+    w = fusion.last_gate
+    assert torch.isfinite(out.z).all() and torch.isfinite(w).all()
+    assert (w > 0).all() and (w < 1).all()
+    if not train:  # an infinite error is clipped, not a NaN
+        fusion(torch.randn(1, 6), torch.randn(1, 5), torch.tensor([[float("inf"), 1.0, 1.0]]))
+        assert torch.isfinite(fusion.last_gate).all() and (fusion.last_gate < 1).all()
+
+
+def test_inaf_running_stats_update_in_train_and_freeze_in_eval():
+    torch.manual_seed(0)
+    fusion = InafFusion(6, 5, gate_hidden=8, momentum=0.1)
+    assert {"error_mean", "error_var", "error_count"} <= set(fusion.state_dict())
+    a, b = torch.randn(2, 8, 6), torch.randn(2, 8, 5)
+    e1 = log_uniform_errors(2, 8, 3, low=-6.0, high=-2.0)
+    fusion.train()
+    fusion(a, b, e1)
+    log1 = torch.log(e1 + 1e-9).reshape(-1, 3)
+    # The first batch sets the statistics (no drift from the initial 0 / 1).
+    torch.testing.assert_close(fusion.error_mean, log1.mean(0))
+    torch.testing.assert_close(fusion.error_var, log1.var(0))
+    assert int(fusion.error_count) == 1
+    e2 = log_uniform_errors(2, 8, 3, low=0.0, high=2.0)
+    fusion(a, b, e2)
+    log2 = torch.log(e2 + 1e-9).reshape(-1, 3)
+    torch.testing.assert_close(fusion.error_mean, 0.5 * (log1.mean(0) + log2.mean(0)))  # m = max(0.1, 1/2)
+    assert int(fusion.error_count) == 2
+    for _ in range(20):
+        fusion(a, b, e2)
+    m = fusion.error_mean.clone()
+    fusion(a, b, e1)  # past the warm-up, the momentum applies
+    torch.testing.assert_close(fusion.error_mean, 0.9 * m + 0.1 * log1.mean(0))
+
+    frozen = {k: v.clone() for k, v in fusion.state_dict().items() if k.startswith("error_")}
+    fusion.eval()
+    with torch.no_grad():
+        z1 = fusion(a, b, e1).z
+        fusion(a, b, e2 * 1e3)
+        z2 = fusion(a, b, e1).z
+    for k, v in frozen.items():
+        assert torch.equal(getattr(fusion, k), v), k
+    assert torch.equal(z1, z2)
+    with pytest.raises(ValueError, match="non-finite"):
+        fusion.train()(a, b, torch.full((2, 8, 3), float("nan")))
+    assert torch.equal(fusion.error_mean, frozen["error_mean"])
+
+
+def test_inaf_gated_out_branch_has_no_influence():
+    torch.manual_seed(0)
+    fusion = InafFusion(6, 5, gate_hidden=8).eval()
+    with torch.no_grad():
+        fusion.gate_net[-1].bias[6:] = -50.0  # close the DL half of the gate
+    theta_icp, errors = torch.randn(3, 4, 6), log_uniform_errors(3, 4, 3)
+    with torch.no_grad():
+        z1 = fusion(theta_icp, torch.randn(3, 4, 5), errors).z
+        w = fusion.last_gate
+        z2 = fusion(theta_icp, 100.0 * torch.randn(3, 4, 5), errors).z
+        z3 = fusion(theta_icp + 1.0, torch.randn(3, 4, 5), errors).z
+    assert (w[..., 6:] < 1e-5).all() and (w[..., :6] > 0.5).all()
+    torch.testing.assert_close(z1, z2, atol=1e-3, rtol=0)
+    assert not torch.allclose(z1, z3, atol=1e-2)  # the ICP branch still matters
+
+
+def test_inaf_gate_parameters_are_exactly_the_gate_network():
+    fusion = InafFusion(6, 5, error_dim=3, gate_hidden=8)
+    gate = fusion.gate_parameters()
+    assert [id(p) for p in gate] == [id(p) for p in fusion.gate_net.parameters()]
+    assert sum(p.numel() for p in gate) == (3 * 8 + 8) + (8 * 11 + 11)
+    rest = {id(p) for p in fusion.net.parameters()}
+    assert rest.isdisjoint(id(p) for p in gate)
+    assert {id(p) for p in fusion.parameters()} == rest | {id(p) for p in gate}
+    # Only f gets gradients from a loss when the rest is frozen (the online adaptation's case).
+    for p in fusion.net.parameters():
+        p.requires_grad_(False)
+    fusion.eval()
+    fusion(torch.randn(2, 6), torch.randn(2, 5), log_uniform_errors(2, 3)).z.sum().backward()
+    assert all(p.grad is not None for p in gate)
+
+
+def test_inaf_refuses_missing_or_mismatched_errors():
+    fusion = InafFusion(6, 5, error_dim=3)
+    a, b = torch.randn(2, 4, 6), torch.randn(2, 4, 5)
+    with pytest.raises(ValueError, match="errors"):
+        fusion(a, b)
+    with pytest.raises(ValueError, match="errors"):
+        fusion(a, b, None)
+    with pytest.raises(ValueError):
+        fusion(a, b, torch.ones(2, 4, 2))
+    with pytest.raises(ValueError):
+        fusion(a, b, torch.ones(2, 3, 3))
+    with pytest.raises(ValueError):
+        fusion(a, None, torch.ones(2, 4, 3))
+
+
+# --------------------------------------------------------------------------- model
+
+
+@pytest.mark.parametrize("fusion", ["attention", "inaf"])
+def test_model_with_new_fusions_builds_runs_and_round_trips(fusion):
+    torch.manual_seed(0)
+    cfg = small_config(fusion=fusion)
+    net = OdometryNet(cfg)
+    x, d, e = torch.randn(2, 3, 10), torch.randn(2, 3, 12), log_uniform_errors(2, 3, 3)
+    base = torch.eye(4).expand(2, 3, 4, 4)
+    out = net(x, d, base, errors=e)
+    assert out.relative.shape == (2, 3, 4, 4) and out.z.shape == (2, 3, 16) and out.weights.shape == (2, 3, 2)
+    assert torch.equal(out.relative, base)  # the zero-initialised head still returns the base
+    d2 = json.loads(json.dumps(cfg.to_dict()))
+    assert ModelConfig.from_dict(d2) == cfg
+    net2 = OdometryNet(ModelConfig.from_dict(d2))
+    net2.load_state_dict(net.state_dict())
+    torch.nn.init.normal_(net.head.out.weight, std=0.1)
+    net2.load_state_dict(net.state_dict())
+    net.eval(), net2.eval()
+    with torch.no_grad():
+        assert torch.equal(net(x, d, base, errors=e).relative, net2(x, d, base, errors=e).relative)
+    if fusion == "inaf":
+        with pytest.raises(ValueError, match="errors"):
+            net(x, d, base)
+    else:
+        assert torch.equal(net(x, d, base, errors=e).z, net(x, d, base).z)  # ignored
+
+
+def test_direct_model_ignores_errors_and_old_configs_still_load():
+    torch.manual_seed(0)
+    old = {"branches": ["icp", "dl"], "icp_in_dim": 10, "icp_dim": 8, "icp_hidden": 16, "icp_depth": 2, "dl_dim": 12,
+           "range_channels": 16, "range_width": 32, "range_blocks": 3, "fusion": "direct", "fusion_dim": 16,
+           "fusion_hidden": 16, "fusion_depth": 1, "activation": "relu", "lstm_hidden": 16, "lstm_layers": 1,
+           "base": "icp"}
+    cfg = ModelConfig.from_dict(old)
+    assert (cfg.attention_heads, cfg.token_dim, cfg.gate_hidden, cfg.error_dim) == (4, 64, 32, 3)
+    net = OdometryNet(cfg)
+    x, d, base = torch.randn(1, 3, 10), torch.randn(1, 3, 12), torch.eye(4).expand(1, 3, 4, 4)
+    assert torch.equal(net(x, d, base).z, net(x, d, base, errors=torch.ones(1, 3, 3)).z)
+    assert ModelConfig.from_dict({}) == ModelConfig()
+
+
+def test_new_fusion_configs_are_validated():
+    for bad in ({"fusion": "attention", "branches": ["icp"]}, {"fusion": "inaf", "branches": ["dl"]},
+                {"fusion": "gated"}, {"fusion": "attention", "token_dim": 10, "attention_heads": 4},
+                {"error_dim": 0}, {"gate_hidden": 1.5}):
+        with pytest.raises(ValueError):
+            ModelConfig.from_dict(bad)
+    ModelConfig.from_dict({"fusion": "direct", "token_dim": 10})  # only the attention fusion needs the multiple
+
+
+def test_parameter_counts_of_the_fusions():
+    cfg = ModelConfig()
+    counts = {f: count_parameters(OdometryNet(ModelConfig.from_dict({**cfg.to_dict(), "fusion": f})).fusion)
+              for f in ("direct", "attention", "inaf")}
+    # Defaults: icp 64, dl 64, z 128, hidden 128, token 64, 4 heads, gate 3 -> 32 -> 128.
+    assert counts["direct"] == (128 * 128 + 128) + (128 * 128 + 128)
+    assert counts["inaf"] == counts["direct"] + (3 * 32 + 32) + (32 * 128 + 128)
+    tokens = 2 * (64 * 64 + 64) + 2 * 64
+    mha = 3 * 64 * 64 + 3 * 64 + 64 * 64 + 64
+    assert counts["attention"] == tokens + mha + 2 * 64 + counts["direct"]

@@ -1,7 +1,7 @@
 """Inference cost per frame of the learned pipelines on 2 cores: range image, CNN, fusion and
 LSTM, measured on the real KITTI scans (goal: at most 40 ms a frame for all of it).
 
-    .venv/bin/python benchmarks/bench_inference.py [--weights DIR] [--repeat 30]
+    .venv/bin/python benchmarks/bench_inference.py [--checkpoint PATH] [--repeat 30]
 
 Times one frame at a time, as a stream would; the stages batch the CNN (`dl_pe.batch_size`),
 which is cheaper per frame than this.
@@ -36,11 +36,11 @@ def per_frame_ms(fn, repeat: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--weights", type=Path, help="folder with direct.pt [default: the shipped weights]")
+    parser.add_argument("--checkpoint", type=Path, help="a checkpoint with the image branch [default: the shipped direct.pt]")
     parser.add_argument("--repeat", type=int, default=30)
     args = parser.parse_args()
     torch.set_num_threads(2)
-    model = load_learned(args.weights / "direct.pt" if args.weights else resolve("direct"))
+    model = load_learned(args.checkpoint or resolve("direct"))
     scans = [read_bin(p) for p in sorted(REAL.glob("*.bin"))]
     config = model.range_image
     images = [project(s, config).astype(np.float16) for s in scans]
@@ -56,7 +56,7 @@ def main() -> None:
             "encoders + fusion + LSTM step": per_frame_ms(lambda: model.net(icp, theta, base, state), args.repeat),
         }
     total = sum(parts.values())
-    print(f"direct model, images {config.height} x {config.width}, {torch.get_num_threads()} threads, median of {args.repeat}:")
+    print(f"{model.meta.get('pipeline', 'learned')} model, images {config.height} x {config.width}, {torch.get_num_threads()} threads, median of {args.repeat}:")
     for name, ms in parts.items():
         print(f"  {name:<38} {ms:6.2f} ms")
     print(f"  {'total learned part per frame':<38} {total:6.2f} ms (goal <= 40 ms)")

@@ -246,7 +246,7 @@ def training_options(command: Callable[..., Any]) -> Callable[..., Any]:
     options = [
         click.option("--data", required=True, type=click.Path(path_type=Path, exists=True, file_okay=False), help="KITTI root with ground truth (e.g. made by `inaf-batch simulate`)."),
         click.option("--train", "sequences", default="00-08", show_default=True, help="Sequences to train on: 00-08, or 00,02,05."),
-        click.option("--pipeline", "recipe", required=True, type=click.Choice(["icp_qe", "dl_pe", "direct"]), help="Which learned pipeline's weights to train."),
+        click.option("--pipeline", "recipe", required=True, type=click.Choice(["icp_qe", "dl_pe", "direct", "attention", "inaf"]), help="Which learned pipeline's weights to train."),
         click.option("--out", type=click.Path(path_type=Path), required=True, help="Folder for the checkpoint (NAME.pt), split, history and loss curve."),
         click.option("--encoder", type=click.Path(path_type=Path, exists=True, dir_okay=False), help="A trained dl_pe checkpoint whose image encoder `direct` fuses (frozen) [default: the shipped dl_pe]."),
         click.option("--frames", help="Frames A:B of every sequence."),
@@ -260,7 +260,7 @@ def training_options(command: Callable[..., Any]) -> Callable[..., Any]:
 
 
 def _encoder_path(recipe: str, encoder: Path | None) -> Path | None:
-    if recipe != "direct" or encoder is not None:
+    if recipe in ("icp_qe", "dl_pe") or encoder is not None:
         return encoder
     from inaf_batch.weights import resolve
 

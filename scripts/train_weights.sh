@@ -18,7 +18,7 @@ for spec in 00:100:500 01:100:500 02:100:500 03:100:500 04:0:271 05:100:500 06:1
 done
 common=(--data "$DATA" --train 00-08 --cache-dir "$WORK/cache")
 $CLI train "${common[@]}" --pipeline icp_qe --out "$WORK/icp_qe"
-$CLI train "${common[@]}" --pipeline dl_pe --out "$WORK/dl_pe" --epochs 25
+$CLI train "${common[@]}" --pipeline dl_pe --out "$WORK/dl_pe" --epochs 25 --chained-weight 0
 $CLI train "${common[@]}" --pipeline direct --out "$WORK/direct" --encoder "$WORK/dl_pe/dl_pe.pt"
 for name in icp_qe dl_pe direct; do
   cp "$WORK/$name/$name.pt" "inaf_batch/weights/$name.pt"

@@ -195,3 +195,83 @@ def test_tune_command_runs_a_small_hyperband_search(drive_root, cache, tmp_path)
     assert result.exit_code == 0, result.output
     assert "best of 3 trials" in result.output
     assert (out / "tune.md").is_file() and (out / "tune.json").is_file()
+
+
+@pytest.fixture(scope="module")
+def trained_inaf(trained, drive_root, cache, tmp_path_factory):
+    """An INAF checkpoint trained briefly on drive 00, its head then made to react to the gate as
+    a longer training makes it (two epochs leave the zero-initialised output layer near zero, and
+    a head that ignores the gate gives the adaptation nothing to work with)."""
+    dl, _ = trained
+    out = tmp_path_factory.mktemp("inaf")
+    config = TrainConfig(batch_size=4, max_epochs=2, patience=10, learning_rate=3e-4)
+    run = train_pipeline("inaf", drive_root, ["00"], out / "inaf", cache_dir=cache, train_config=config,
+                         recipe_config=RecipeConfig(window=WINDOW), encoder=dl.checkpoint, progress=False)
+    model = load_learned(run.checkpoint)
+    torch.manual_seed(0)
+    with torch.no_grad():
+        model.net.head.out.weight.normal_(0.0, 0.3)
+    path = out / "inaf-reacting.pt"
+    model.save(path, model.meta)
+    return path
+
+
+def test_inaf_pipeline_adapts_online_and_keeps_its_weights(trained_inaf, drive_root, cache, tmp_path):
+    weights = str(trained_inaf)
+    runs = {}
+    for adapt in (True, False):
+        result = inaf_batch.run(drive_root, sequence="01", pipeline="inaf", out=tmp_path / f"adapt-{adapt}", cache_dir=cache,
+                                overrides={"dl_pe.weights": weights, "fusion.weights": weights, "fusion.adapt": adapt})
+        runs[adapt] = result
+    from inaf_batch.cache import CacheStore
+
+    store = CacheStore(cache)
+    entries = {a: store.lookup("fusion", {r.name: r.key for r in run.records}["fusion"]) for a, run in runs.items()}
+    summary = entries[True].meta["adaptation"]
+    assert summary["adapted"] > 0 and summary["steps_kept"] > 0
+    assert summary["mean_energy_after"] < summary["mean_energy_before"]  # on a drive it was not trained on
+    assert "adaptation" not in entries[False].meta
+    w = entries[True].read_table(columns=["weights"]).column("weights").to_pylist()
+    assert w[0] is None and all(len(row) == 2 and all(0 < v < 1 for v in row) for row in w[1:])
+
+
+def test_adaptation_lowers_the_alignment_error_of_pairs_never_trained_on(trained_inaf, drive_root, cache):
+    """Each pair of drive 01 (INAF trained on 00 only): the adapted gate's prediction aligns at
+    least as well and better on some, the gate stays within its bound, and reset restores it."""
+    from inaf_batch.nn.adapt import AdaptConfig, OnlineAdapter
+    from inaf_batch.registration.alignment import alignment_energy, alignment_errors_torch
+    from inaf_batch.stages.fusion import alignment_inputs
+    from inaf_batch.train.odometry import encoder_features
+
+    model = load_learned(trained_inaf)
+    drive = load_drive(drive_root, "01", cache, with_images=True, with_errors=True)
+    planned, _, store, _ = inaf_batch.plan_run(drive_root, sequence="01", pipeline="features", cache_dir=cache)
+    alignment = store.lookup("alignment", {p.stage.name: p.key for p in planned}["alignment"])
+    _, feedback = alignment_inputs(alignment, np.arange(FRAMES))
+    theta = encoder_features(model, [drive])[0]
+    config = AdaptConfig(steps=3)
+    adapter = OnlineAdapter(list(model.net.fusion.gate_parameters()), config)
+    results = []
+    for t in range(1, FRAMES):
+        overlap, pairs = feedback[t]
+        if pairs is None:
+            continue
+        args = (torch.from_numpy(drive.icp_features[t : t + 1])[None], torch.from_numpy(theta[t : t + 1])[None],
+                torch.from_numpy(drive.icp_relative[t : t + 1])[None])
+        e = torch.from_numpy(drive.errors[t : t + 1])[None]
+
+        def energy(args=args, e=e, pairs=pairs) -> torch.Tensor:
+            return alignment_energy(alignment_errors_torch(model.net(*args, errors=e).relative[0, 0], pairs))
+
+        adapter.reset()
+        result = adapter.adapt(energy, overlap)
+        if not result.skipped:
+            results.append(result)
+            assert result.energy_after <= result.energy_before
+            assert adapter.drift() <= config.max_drift + 1e-9
+    better = [r for r in results if r.energy_after < r.energy_before]
+    assert len(results) > FRAMES // 2 and better  # never worse, lower on some pairs (its effect size is small)
+    adapter.reset()
+    assert adapter.drift() == 0.0
+    skipped = adapter.adapt(lambda: torch.zeros(()), overlap=0.1)
+    assert skipped.skipped and adapter.drift() == 0.0

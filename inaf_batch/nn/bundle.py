@@ -86,7 +86,7 @@ class Prediction:
 
 
 def predict_sequence(model: LearnedOdometry, icp_features: Any | None, dl_features: Any | None, base: Any | None,
-                     chunk: int = 256) -> Prediction:
+                     chunk: int = 256, errors: Any | None = None) -> Prediction:
     """The net over one drive's consecutive pairs (numpy in, numpy out), the LSTM state carried
     from pair to pair; ``chunk`` pairs per call bound the memory, not the result."""
     import numpy as np
@@ -104,7 +104,8 @@ def predict_sequence(model: LearnedOdometry, icp_features: Any | None, dl_featur
     with torch.inference_mode():
         for start in range(0, n, chunk):
             out = model.net(part(icp_features, start, torch.float32), part(dl_features, start, torch.float32),
-                            part(base, start, torch.float64) if model.config.base == "icp" else None, state)
+                            part(base, start, torch.float64) if model.config.base == "icp" else None, state,
+                            errors=part(errors, start, torch.float32))
             state = out.state
             outputs.append(out)
     if not outputs:
@@ -113,3 +114,54 @@ def predict_sequence(model: LearnedOdometry, icp_features: Any | None, dl_featur
     cat = lambda name: torch.cat([getattr(o, name)[0] for o in outputs]).numpy()  # noqa: E731
     weights = None if outputs[0].weights is None else cat("weights").astype(np.float32)
     return Prediction(cat("relative").astype(np.float64), cat("correction").astype(np.float64), cat("z").astype(np.float32), weights)
+
+
+def predict_adapting(model: LearnedOdometry, icp_features: Any, dl_features: Any, base: Any, errors: Any,
+                     feedback: list, config: Any) -> tuple[Prediction, dict[str, Any]]:
+    """INAF over a drive pair by pair, adapting the gate online: each pair is predicted, the
+    gate takes a few steps lowering the alignment error of that prediction (correspondences
+    ``feedback[t] = (overlap, Correspondences or None)`` held fixed), and the pair is predicted
+    again with the adapted gate, which carries on to the next pairs. The trained weights are
+    restored afterwards, so the model object is unchanged."""
+    import numpy as np
+
+    from inaf_batch.nn.adapt import OnlineAdapter
+    from inaf_batch.registration.alignment import alignment_energy, alignment_errors_torch
+
+    fusion = model.net.fusion
+    adapter = OnlineAdapter(list(fusion.gate_parameters()), config)
+    tensor = lambda a, t, dtype: torch.as_tensor(np.array(a[t : t + 1]), dtype=dtype).unsqueeze(0)  # noqa: E731
+    outputs, results, state = [], [], None
+    try:
+        for t in range(len(base)):
+            args = (tensor(icp_features, t, torch.float32), tensor(dl_features, t, torch.float32), tensor(base, t, torch.float64))
+            e = tensor(errors, t, torch.float32)
+            overlap, pairs = feedback[t]
+
+            def energy(args=args, e=e, pairs=pairs) -> torch.Tensor:
+                relative = model.net(*args, state, errors=e).relative[0, 0]
+                return alignment_energy(alignment_errors_torch(relative, pairs))
+
+            if pairs is not None:
+                results.append(adapter.adapt(energy, overlap))
+            with torch.no_grad():
+                out = model.net(*args, state, errors=e)
+            state = out.state
+            outputs.append(out)
+    finally:
+        drift = adapter.drift()
+        adapter.reset()
+    cat = lambda name: torch.cat([getattr(o, name)[0] for o in outputs]).numpy()  # noqa: E731
+    adapted = [r for r in results if not r.skipped]
+    summary = {
+        "pairs": len(base),
+        "adapted": len(adapted),
+        "skipped": len(base) - len(adapted),
+        "steps_kept": int(sum(r.steps_kept for r in adapted)),
+        "mean_energy_before": float(np.mean([r.energy_before for r in adapted])) if adapted else None,
+        "mean_energy_after": float(np.mean([r.energy_after for r in adapted])) if adapted else None,
+        "final_gate_drift": drift,
+    }
+    weights = None if outputs[0].weights is None else cat("weights").astype(np.float32)
+    prediction = Prediction(cat("relative").astype(np.float64), cat("correction").astype(np.float64), cat("z").astype(np.float32), weights)
+    return prediction, summary

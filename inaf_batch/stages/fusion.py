@@ -21,6 +21,12 @@ from inaf_batch.stages.tables import fixed_column, fixed_values, poses_column
 @dataclass(frozen=True)
 class FusionConfig:
     weights: str = "direct"  # a shipped checkpoint's name or a .pt path
+    adapt: bool = True  # INAF only: adapt the gate online from the alignment feedback
+    adapt_steps: int = 3  # gradient steps per scan pair
+    adapt_step: float = 0.05  # norm of one update over the gate's parameters
+    adapt_max_drift: float = 0.5  # how far the gate may move from its trained weights
+    adapt_pull: float = 0.01  # cost of reaching max_drift, as a share of the pair's alignment error
+    adapt_min_overlap: float = 0.5  # no adaptation on pairs overlapping less
 
 
 def weights_key(config: FusionConfig) -> str:
@@ -53,6 +59,31 @@ def dl_inputs(entry: CacheEntry, dim: int) -> tuple[np.ndarray, np.ndarray, np.n
     return table.column("frame").to_numpy(), table.column("stamp").to_numpy(), values
 
 
+def alignment_inputs(entry: CacheEntry, frames: np.ndarray) -> tuple[np.ndarray, list]:
+    """The alignment errors (N, 3) and, per scan, (overlap, correspondences or None)."""
+    from inaf_batch.registration.alignment import Correspondences
+
+    table = entry.read_table()
+    if not np.array_equal(table.column("frame").to_numpy(), frames):
+        raise ConfigError("pipeline", "alignment and icp_qe cover different frames")
+    errors = fixed_values(table, "errors", 3).astype(np.float32)
+    feedback = []
+    for overlap, pairs in zip(table.column("overlap").to_numpy(), table.column("pairs").to_pylist()):
+        c = None
+        if pairs is not None:
+            rows = np.asarray(pairs, dtype=np.float64).reshape(-1, 12)
+            c = Correspondences(rows[:, 0:3], rows[:, 3:6], rows[:, 6:9], rows[:, 9:12], float(overlap))
+        feedback.append((float(overlap), c))
+    return errors, feedback
+
+
+def _adapt_config(config: FusionConfig):  # noqa: ANN202
+    from inaf_batch.nn.adapt import AdaptConfig
+
+    return AdaptConfig(steps=config.adapt_steps, step=config.adapt_step, max_drift=config.adapt_max_drift,
+                       pull=config.adapt_pull, min_overlap=config.adapt_min_overlap)
+
+
 def _needed(ctx: StageContext, name: str, why: str) -> CacheEntry:
     entry = ctx.inputs.get(name)
     if entry is None:
@@ -61,7 +92,7 @@ def _needed(ctx: StageContext, name: str, why: str) -> CacheEntry:
 
 
 def compute(ctx: StageContext) -> None:
-    from inaf_batch.nn.bundle import predict_sequence
+    from inaf_batch.nn.bundle import predict_adapting, predict_sequence
 
     model = load_model(ctx.config.weights)
     config = model.config
@@ -80,8 +111,15 @@ def compute(ctx: StageContext) -> None:
     assert frames is not None and stamps is not None
     n = len(frames)
     pairs = slice(1, n)  # pair t is (scan t-1, scan t); scan 0 has no motion
-    prediction = predict_sequence(model, None if icp is None else icp[pairs], None if dl is None else dl[pairs],
-                                  None if base is None else base[pairs])
+    errors = feedback = None
+    if config.fusion == "inaf":
+        errors, feedback = alignment_inputs(_needed(ctx, "alignment", "INAF gates on the alignment errors"), frames)
+    inputs = (None if icp is None else icp[pairs], None if dl is None else dl[pairs], None if base is None else base[pairs])
+    if feedback is not None and ctx.config.adapt:
+        prediction, adaptation = predict_adapting(model, *inputs, errors[pairs], feedback[1:], _adapt_config(ctx.config))
+        ctx.output.meta["adaptation"] = adaptation
+    else:
+        prediction = predict_sequence(model, *inputs, errors=None if errors is None else errors[pairs])
     relative = np.tile(np.eye(4), (n, 1, 1))
     relative[pairs] = prediction.relative
     correction = np.zeros((n, 6))
@@ -121,7 +159,7 @@ STAGE = register(
         name="fusion",
         version=1,
         inputs=(),
-        optional_inputs=("icp_qe", "dl_pe"),
+        optional_inputs=("icp_qe", "dl_pe", "alignment"),
         config_type=FusionConfig,
         schema="fusion",
         compute=compute,

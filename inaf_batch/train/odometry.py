@@ -12,7 +12,9 @@ The three recipes:
   image pairs (no ICP); the head starts from the training set's mean motion.
 - ``direct``: ICP-QE encoder and theta_DL of a trained DL-PE encoder (frozen: its features are
   computed once), fused by concatenation, LSTM head correcting ICP's motion. Freezing the CNN is
-  what makes fusion training minutes instead of hours on two cores."""
+  what makes fusion training minutes instead of hours on two cores.
+- ``attention`` and ``inaf``: as ``direct`` with the attention fusion, or with INAF's gate on
+  the alignment errors of the ICP estimate (the alignment stage's)."""
 
 from __future__ import annotations
 
@@ -39,7 +41,8 @@ from inaf_batch.nn.model import ModelConfig
 from inaf_batch.nn.pose import vector_from_se3
 from inaf_batch.train.trainer import TrainConfig, TrainResult, train
 
-RECIPES = ("icp_qe", "dl_pe", "direct")
+RECIPES = ("icp_qe", "dl_pe", "direct", "attention", "inaf")
+FUSED = ("direct", "attention", "inaf")  # both branches, the DL-PE encoder frozen
 
 
 @dataclass(frozen=True)
@@ -61,6 +64,7 @@ class Drive:
     icp_relative: np.ndarray  # (N, 4, 4)
     target: np.ndarray  # (N, 4, 4) ground-truth motion in the LiDAR frame
     images: np.ndarray | None = None  # (N, 8, H, W) float16
+    errors: np.ndarray | None = None  # (N, 3) alignment errors at the ICP estimate
 
 
 def parse_sequences(text: str) -> list[str]:
@@ -87,7 +91,7 @@ def lidar_motions(gt_poses: np.ndarray, sensor_to_gt: np.ndarray) -> np.ndarray:
 
 
 def load_drive(root: Path, sequence: str, cache_dir: Path | None, with_images: bool, frames: str | None = None,
-               progress: dag.ProgressFn = dag.no_progress) -> Drive:
+               progress: dag.ProgressFn = dag.no_progress, with_errors: bool = False) -> Drive:
     """A drive's features through the stage cache (computed once, then read back)."""
     from inaf_batch.api import plan_run
     from inaf_batch.stages.dl_pe import iter_images
@@ -95,7 +99,7 @@ def load_drive(root: Path, sequence: str, cache_dir: Path | None, with_images: b
     from inaf_batch.stages.tables import poses_column
 
     planned, source, store, _ = plan_run(root, sequence=sequence, pipeline="features", cache_dir=cache_dir, frames=frames)
-    until = "range_image" if with_images else "icp_qe"
+    until = "alignment" if with_errors else "range_image" if with_images else "icp_qe"  # the features pipeline's order
     _, entries = dag.run(planned, source, store, dag.Selection(until=until), progress=progress)
     scans = entries["ingest"]
     gt = scans.read_table(columns=["gt_pose"])
@@ -107,7 +111,12 @@ def load_drive(root: Path, sequence: str, cache_dir: Path | None, with_images: b
     if with_images:
         shape = tuple(entries["range_image"].meta["shape"])
         images = np.stack([image for _, _, image in iter_images(entries["range_image"], shape)])
-    return Drive(sequence, np.array(features), np.array(relative), target, images)
+    errors = None
+    if with_errors:
+        from inaf_batch.stages.tables import fixed_values
+
+        errors = np.array(fixed_values(entries["alignment"].read_table(columns=["errors"]), "errors", 3), dtype=np.float32)
+    return Drive(sequence, np.array(features), np.array(relative), target, images, errors)
 
 
 def range_image_settings() -> RangeImageConfig:
@@ -140,6 +149,8 @@ class WindowDataset(Dataset):
         }
         if self.dl is not None:
             item["dl"] = torch.from_numpy(self.dl[d][rows])
+        if drive.errors is not None:
+            item["errors"] = torch.from_numpy(drive.errors[rows])
         if self.with_images:
             assert drive.images is not None
             item["images"] = torch.from_numpy(drive.images[start - 1 : start + self.window])  # one more: the first pair's previous
@@ -164,7 +175,7 @@ class Trainable(torch.nn.Module):
             b, t = pairs.shape[:2]
             dl = self.encoder(pairs.flatten(0, 1)).view(b, t, -1)
         base = batch["base"] if config.base == "icp" else None
-        return self.net(batch["icp"], dl, base).relative.to(batch["target"].dtype)
+        return self.net(batch["icp"], dl, base, errors=batch.get("errors")).relative.to(batch["target"].dtype)
 
 
 def _stats(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -201,8 +212,8 @@ def model_config(recipe: str, params: dict[str, Any] | None = None) -> ModelConf
         return ModelConfig(branches=("icp",), fusion="single", base="icp", **common)
     if recipe == "dl_pe":
         return ModelConfig(branches=("dl",), fusion="single", base="identity", **common)
-    if recipe == "direct":
-        return ModelConfig(branches=("icp", "dl"), fusion="direct", base="icp", **common)
+    if recipe in FUSED:
+        return ModelConfig(branches=("icp", "dl"), fusion=recipe, base="icp", **common)
     raise ConfigError("--pipeline", f"no training recipe for '{recipe}' (recipes: {', '.join(RECIPES)})")
 
 
@@ -224,9 +235,9 @@ def build_model(recipe: str, drives: Sequence[Drive], params: dict[str, Any] | N
         mean, std = image_channel_stats(drives)
         model.encoder.set_input_stats(torch.from_numpy(mean).float(), torch.from_numpy(std).float())
         model.net.head.set_output_bias(torch.from_numpy(outputs.mean(axis=0)).float())
-    if recipe == "direct":
+    if recipe in FUSED:
         if encoder_from is None or encoder_from.encoder is None:
-            raise ConfigError("--encoder", "direct fusion needs a trained DL-PE checkpoint for its image encoder")
+            raise ConfigError("--encoder", f"{recipe} fusion needs a trained DL-PE checkpoint for its image encoder")
         assert model.encoder is not None
         model.encoder.load_state_dict(encoder_from.encoder.state_dict())
         model.encoder.requires_grad_(False)
@@ -284,10 +295,10 @@ class TrainedPipeline:
 def prepare(recipe: str, data: Path, sequences: Iterable[str], cache_dir: Path | None, frames: str | None,
             window: int, encoder_from: LearnedOdometry | None,
             progress: dag.ProgressFn = dag.no_progress) -> tuple[list[Drive], WindowDataset, list[np.ndarray] | None]:
-    with_images = recipe in ("dl_pe", "direct")
-    drives = [load_drive(data, s, cache_dir, with_images, frames, progress) for s in sequences]
+    with_images = recipe == "dl_pe" or recipe in FUSED
+    drives = [load_drive(data, s, cache_dir, with_images, frames, progress, with_errors=recipe == "inaf") for s in sequences]
     dl = None
-    if recipe == "direct":
+    if recipe in FUSED:
         assert encoder_from is not None
         dl = encoder_features(encoder_from, drives)
     return drives, WindowDataset(drives, window, dl, with_images=recipe == "dl_pe"), dl

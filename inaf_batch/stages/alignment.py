@@ -1,0 +1,98 @@
+"""alignment: INAF's feedback per scan pair. Correspondences of this scan onto the previous one
+at the ICP estimate (fixed from then on, so the losses are smooth in the pose) and the three
+alignment losses there; the fusion stage normalises the losses into the gate's input and, when
+adapting online, re-evaluates them at its own predicted pose."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+
+from inaf_batch.dag import Stage, StageContext, register
+from inaf_batch.prefetch import prefetch
+from inaf_batch.schemas import load_schema
+from inaf_batch.stages.tables import fixed_column, iter_points, poses_column
+
+# the errors when no correspondence set could be drawn: the gate's largest inputs
+NO_PAIRS_ERRORS = (1.0, 1.0, 4.0)
+
+
+@dataclass(frozen=True)
+class AlignmentStageConfig:
+    pairs: int = 512  # correspondences kept per scan pair
+    cloud_points: int = 20_000  # each scan subsampled to this before the KD-trees (speed)
+    max_distance: float = 1.0  # m, correspondence gate at the ICP estimate
+    normal_neighbours: int = 10
+    min_pairs: int = 50
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.pairs < 1 or self.cloud_points < 100 or self.max_distance <= 0 or self.min_pairs < 1:
+            raise ValueError("pairs >= 1, cloud_points >= 100, max_distance > 0 and min_pairs >= 1 are needed")
+
+
+def _subsample(points: np.ndarray, count: int, seed: int) -> np.ndarray:
+    if len(points) <= count:
+        return points
+    return points[np.sort(np.random.default_rng(seed).choice(len(points), size=count, replace=False))]
+
+
+def compute(ctx: StageContext) -> None:
+    from inaf_batch.registration.alignment import AlignmentConfig, TooFewCorrespondences, alignment_errors, find_correspondences
+
+    config: AlignmentStageConfig = ctx.config
+    relatives = poses_column(ctx.inputs["icp_qe"].read_table(columns=["relative"]), "relative")
+    scans = ctx.inputs["ingest"]
+    search = AlignmentConfig(points=config.pairs, max_distance=config.max_distance, normal_neighbours=config.normal_neighbours,
+                             min_correspondences=config.min_pairs, seed=config.seed)
+    frames, stamps, errors, overlaps, pairs = [], [], [], [], []
+    previous = None
+    for index, (frame, stamp, points, _) in enumerate(ctx.progress(prefetch(iter_points(scans), depth=2), scans.rows, "alignment")):
+        cloud = _subsample(points[:, :3], config.cloud_points, config.seed)
+        e, overlap, kept = NO_PAIRS_ERRORS, 0.0, None
+        if previous is not None:
+            try:
+                c = find_correspondences(cloud, previous, relatives[index], search)
+                e, overlap = tuple(alignment_errors(relatives[index], c)), c.overlap
+                kept = np.hstack([c.source, c.target, c.target_normals, c.source_normals]).astype(np.float32).reshape(-1)
+            except TooFewCorrespondences:
+                pass
+        frames.append(frame)
+        stamps.append(stamp)
+        errors.append(e)
+        overlaps.append(overlap)
+        pairs.append(kept)
+        previous = cloud
+    ctx.output.write_table(_table(frames, stamps, np.asarray(errors, dtype=np.float64), overlaps, pairs))
+
+
+def _table(frames: list[int], stamps: list[float], errors: np.ndarray, overlaps: list[float], pairs: list[np.ndarray | None]) -> pa.Table:
+    offsets = np.zeros(len(pairs) + 1, dtype=np.int32)
+    np.cumsum([0 if p is None else len(p) for p in pairs], out=offsets[1:])
+    present = [p for p in pairs if p is not None]
+    values = pa.array(np.concatenate(present) if present else np.zeros(0, np.float32), type=pa.float32())
+    return pa.table(
+        {
+            "frame": pa.array(frames, type=pa.int32()),
+            "stamp": pa.array(stamps, type=pa.float64()),
+            "errors": fixed_column(errors, 3),
+            "overlap": pa.array(overlaps, type=pa.float64()),
+            "pairs": pa.ListArray.from_arrays(pa.array(offsets), values, mask=pa.array([p is None for p in pairs])),
+        },
+        schema=load_schema("alignment").arrow,
+    )
+
+
+STAGE = register(
+    Stage(
+        name="alignment",
+        version=1,
+        inputs=("ingest", "icp_qe"),
+        config_type=AlignmentStageConfig,
+        schema="alignment",
+        compute=compute,
+        doc="correspondences and alignment losses of each scan pair at the ICP estimate (INAF's feedback)",
+    )
+)

@@ -2,7 +2,7 @@
 # Trains the shipped checkpoints (inaf_batch/weights/{icp_qe,dl_pe,direct}.pt) from nothing:
 # simulates drives along the real KITTI 00-08 motion (400 frames each, 04 whole), then trains
 # icp_qe, dl_pe and direct (which fuses dl_pe's frozen encoder), and copies the best checkpoints
-# into inaf_batch/weights/. About 50 minutes on 2 CPU cores. Resumes where it stopped.
+# into inaf_batch/weights/. About 45 minutes on 2 CPU cores. Resumes where it stopped.
 #   scripts/train_weights.sh [WORK_DIR]     (default out/train)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -18,7 +18,7 @@ for spec in 00:100:500 01:100:500 02:100:500 03:100:500 04:0:271 05:100:500 06:1
 done
 common=(--data "$DATA" --train 00-08 --cache-dir "$WORK/cache")
 $CLI train "${common[@]}" --pipeline icp_qe --out "$WORK/icp_qe"
-$CLI train "${common[@]}" --pipeline dl_pe --out "$WORK/dl_pe" --epochs 25 --chained-weight 0
+$CLI train "${common[@]}" --pipeline dl_pe --out "$WORK/dl_pe" --epochs 15 --chained-weight 0
 $CLI train "${common[@]}" --pipeline direct --out "$WORK/direct" --encoder "$WORK/dl_pe/dl_pe.pt"
 for name in icp_qe dl_pe direct; do
   cp "$WORK/$name/$name.pt" "inaf_batch/weights/$name.pt"

@@ -275,3 +275,26 @@ def test_adaptation_lowers_the_alignment_error_of_pairs_never_trained_on(trained
     assert adapter.drift() == 0.0
     skipped = adapter.adapt(lambda: torch.zeros(()), overlap=0.1)
     assert skipped.skipped and adapter.drift() == 0.0
+
+
+@pytest.mark.parametrize("pipeline", ["icp_qe", "dl_pe", "direct"])
+def test_shipped_weights_run_on_real_scans(pipeline, kitti_copy, tmp_path):
+    """The default pipelines with their shipped checkpoints, on real KITTI scans."""
+    root = kitti_copy(6)
+    result = inaf_batch.run(root, sequence="00", pipeline=pipeline, out=tmp_path / "out", cache_dir=tmp_path / "cache")
+    assert result.metrics is not None and np.isfinite(result.metrics["ate_rmse_m"])
+    poses = np.loadtxt(tmp_path / "out" / "trajectory_kitti.txt").reshape(-1, 3, 4)
+    steps = np.linalg.norm(np.diff(poses[:, :, 3], axis=0), axis=1)
+    assert ((steps > 0.3) & (steps < 1.5)).all()  # a car's motion, whatever the model learned
+
+
+def test_shipped_weights_are_small_and_safe():
+    from inaf_batch.weights import WEIGHTS_DIR, resolve
+
+    files = sorted(WEIGHTS_DIR.glob("*.pt"))
+    assert {f.stem for f in files} >= {"icp_qe", "dl_pe", "direct"}
+    assert sum(f.stat().st_size for f in files) < 25e6
+    for f in files:
+        model = load_learned(resolve(f.stem))  # weights_only loading
+        assert model.meta["pipeline"] == f.stem and model.meta["train_sequences"] == [f"{i:02d}" for i in range(9)]
+    assert (WEIGHTS_DIR / "MODEL_CARD.md").is_file()

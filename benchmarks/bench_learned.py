@@ -22,7 +22,7 @@ import inaf_batch
 from inaf_batch.train.odometry import parse_sequences
 
 REAL = Path(__file__).resolve().parent.parent / "tests/data/kitti_real_00_f01-10"
-PIPELINES = ("icp", "icp_qe", "dl_pe", "direct")
+PIPELINES = ("icp", "icp_qe", "dl_pe", "direct", "attention", "inaf")
 PAPER = {"icp_qe": (6.31, 6.83), "dl_pe": (5.85, 3.86), "direct": (2.81, 1.82)}  # test set, direct with loop closure
 
 
@@ -30,7 +30,7 @@ def overrides(pipeline: str, weights: Path | None) -> dict[str, str]:
     if pipeline == "icp" or weights is None:
         return {}
     path = str(weights / f"{pipeline}.pt")
-    return {"fusion.weights": path} | ({"dl_pe.weights": path} if pipeline in ("dl_pe", "direct") else {})
+    return {"fusion.weights": path} | ({"dl_pe.weights": path} if pipeline != "icp_qe" else {})
 
 
 def run(pipeline: str, root: Path, sequence: str, weights: Path | None, cache: Path, out: Path) -> dict:

@@ -311,6 +311,26 @@ def tune(data: Path, sequences: str, recipe: str, out: Path, encoder: Path | Non
     click.echo(f"best of {len(result.trials)} trials: {result.best_params} (validation loss {result.best_val_loss:.5f}); table in {out / 'tune.md'}")
 
 
+@main.command()
+@click.option("--data", required=True, type=click.Path(path_type=Path, exists=True, file_okay=False), help="KITTI root of drives never trained on, with ground truth.")
+@click.option("--test", "sequences", default="09,10", show_default=True, help="Sequences to run.")
+@click.option("--out", type=click.Path(path_type=Path), required=True, help="Folder for ablation.md, ablation.json and every run's outputs.")
+@click.option("--weights", type=click.Path(path_type=Path, exists=True, file_okay=False), help="Folder of NAME.pt checkpoints to use instead of the shipped ones.")
+@click.option("--frames", help="Frames A:B of every sequence.")
+@click.option("--cache-dir", type=click.Path(path_type=Path), help="Cache of stage outputs [default: $INAF_CACHE_DIR or ./.inaf-cache].")
+@friendly_errors
+def ablate(data: Path, sequences: str, out: Path, weights: Path | None, frames: str | None, cache_dir: Path | None) -> None:
+    """The paper's ablation: ICP, ICP-QE, DL-PE, direct, attention and INAF (with and without
+    online adaptation) on the same drives, beside the paper's numbers."""
+    from inaf_batch.ablation import ablate as run_ablation
+    from inaf_batch.train.odometry import parse_sequences
+
+    report = run_ablation(data, parse_sequences(sequences), out, weights=weights, cache_dir=cache_dir, frames=frames,
+                          progress=lambda text: click.echo(text, err=True))
+    click.echo((out / "ablation.md").read_text())
+    click.echo(f"written: {out / 'ablation.md'}, {out / 'ablation.json'} ({len(report['rows'])} methods)")
+
+
 @main.command("eval")
 @click.option("--gt", "gt_path", required=True, type=click.Path(path_type=Path), help="Ground-truth trajectory.")
 @click.option("--est", "est_path", required=True, type=click.Path(path_type=Path), help="Estimated trajectory.")

@@ -23,7 +23,7 @@ from inaf_batch.evaluation.trajectory_io import write_kitti, write_tum
 from inaf_batch.geometry.frames import sensor_to_reference
 from inaf_batch.sim.writers import write_poses_mcap
 from inaf_batch.stages.metrics import ground_truth
-from inaf_batch.stages.tables import fixed_column, poses_column
+from inaf_batch.stages.tables import fixed_column, fixed_values, poses_column
 
 TRAJECTORY_STAGES = ("odometry",)  # the last of these in the run gives the exported trajectory
 _PACKAGES = ("inaf-batch", "numpy", "pyarrow", "open3d", "scipy", "gtsam", "torch", "click")
@@ -89,8 +89,35 @@ def export_run(
         _export_metrics(out, metrics, scans, entries[trajectory_stage], context.get("title", "run"))
         manifest.setdefault("outputs", []).extend(["metrics.json", "metrics.md", "trajectory.png"])
         manifest["metrics"] = {k: metrics[k] for k in ("t_err_pct", "r_err_deg_per_100m", "ate_rmse_m", "fps")}
+    fusion = entries.get("fusion")
+    if fusion is not None and trajectory_stage is not None and _export_fusion_weights(out, fusion, entries[trajectory_stage], entries.get("alignment"), context.get("title", "run")):
+        manifest.setdefault("outputs", []).append("fusion_weights.png")
     _write_text(out / "manifest.json", json.dumps(manifest, indent=2) + "\n")
     return manifest
+
+
+def _export_fusion_weights(out: Path, fusion: CacheEntry, trajectory: CacheEntry, alignment: CacheEntry | None, title: str) -> bool:
+    """fusion_weights.png when the fusion keeps per-branch weights (attention, INAF)."""
+    from inaf_batch.evaluation.report import notable_frames, plot_fusion_weights
+    from inaf_batch.geometry.se3 import so3_log
+
+    table = fusion.read_table(columns=["frame", "weights"])
+    rows = table.column("weights").to_pylist()
+    if all(r is None for r in rows[1:]) or len(rows) < 3:
+        return False
+    motion = trajectory.read_table(columns=["stamp", "relative"])
+    relative = poses_column(motion, "relative")[1:]
+    dt = np.maximum(np.diff(motion.column("stamp").to_numpy()), 1e-6)
+    speed = np.linalg.norm(relative[:, :3, 3], axis=1) / dt
+    yaw_rate = np.degrees(np.array([so3_log(r)[2] for r in relative[:, :3, :3]])) / dt
+    weights = np.array(rows[1:], dtype=np.float64)
+    error = None
+    if alignment is not None:
+        error = fixed_values(alignment.read_table(columns=["errors"]), "errors", 3)[1:, 1]  # point-to-plane
+    frames = table.column("frame").to_numpy()[1:]
+    _atomic(out / "fusion_weights.png", lambda tmp: plot_fusion_weights(frames, weights, speed, yaw_rate, tmp, f"{title}: fusion weights",
+                                                                       notable_frames(speed, yaw_rate, error)))
+    return True
 
 
 def _estimate(scans: CacheEntry, trajectory: CacheEntry) -> tuple[pa.Table, np.ndarray, np.ndarray | None]:

@@ -298,3 +298,25 @@ def test_shipped_weights_are_small_and_safe():
         model = load_learned(resolve(f.stem))  # weights_only loading
         assert model.meta["pipeline"] == f.stem and model.meta["train_sequences"] == [f"{i:02d}" for i in range(9)]
     assert (WEIGHTS_DIR / "MODEL_CARD.md").is_file()
+
+
+def test_ablate_command_writes_the_table_and_weight_plots(drive_root, cache, tmp_path):
+    """Every method on one short drive with the shipped weights: one table, the paper beside it."""
+    import json
+
+    from click.testing import CliRunner
+
+    from inaf_batch.cli import main
+
+    out = tmp_path / "ablation"
+    result = CliRunner().invoke(main, ["ablate", "--data", str(drive_root), "--test", "00", "--out", str(out), "--cache-dir", str(cache)])
+    assert result.exit_code == 0, result.output
+    report = json.loads((out / "ablation.json").read_text())
+    assert list(report["rows"]) == ["ICP", "ICP-QE", "DL-PE", "direct", "attention", "INAF, no adaptation", "INAF"]
+    table = (out / "ablation.md").read_text()
+    assert "101.23 / 31.32" in table and "| INAF | `inaf` |" in table
+    for row in report["rows"].values():
+        assert row["sequences"]["00"]["ate_rmse_m"] is not None
+    plots = sorted(p.parent.name for p in (out / "runs").glob("*/fusion_weights.png"))
+    assert any(name.startswith("inaf-") for name in plots) and any(name.startswith("attention-") for name in plots)
+    assert not any(name.startswith(("icp-", "direct-")) for name in plots)  # no weights to plot there

@@ -182,3 +182,47 @@ def plot_segment_errors(per_length: Mapping[Any, Mapping[str, Any]], path: str |
         ax.grid(True, linewidth=0.3)
     fig.tight_layout()
     fig.savefig(Path(path), format="png")
+
+
+def notable_frames(speed: np.ndarray, yaw_rate: np.ndarray, alignment_error: np.ndarray | None) -> dict[str, int]:
+    """The frames the paper's weight figure singles out: straight driving (the fastest frame
+    among the 20 % with the smallest yaw rate), turning (the largest yaw rate) and, where the
+    alignment errors are known, the worst-aligned pair (where a moving object or clutter would
+    show; the drive's content is not known here, so it is named by what was measured)."""
+    frames: dict[str, int] = {}
+    if len(speed) < 3:
+        return frames
+    calm = np.abs(yaw_rate) <= np.quantile(np.abs(yaw_rate), 0.2)
+    frames["straight driving"] = int(np.flatnonzero(calm)[np.argmax(speed[calm])])
+    frames["turning"] = int(np.argmax(np.abs(yaw_rate)))
+    if alignment_error is not None and np.isfinite(alignment_error).any():
+        frames["largest alignment error"] = int(np.nanargmax(alignment_error))
+    return frames
+
+
+def plot_fusion_weights(frames: ArrayLike, weights: ArrayLike, speed: ArrayLike, yaw_rate: ArrayLike, path: str | Path,
+                        title: str, marks: Mapping[str, int] | None = None, labels: tuple[str, str] = ("ICP-QE", "DL-PE")) -> None:
+    """The fusion's per-branch weights over the drive, speed and yaw rate under them, with the
+    notable frames marked (the paper's mask figure)."""
+    f = np.asarray(frames)
+    w = np.asarray(weights, dtype=np.float64)
+    fig = _new_figure(10.0, 7.0)
+    axes = [fig.add_subplot(3, 1, k + 1) for k in range(3)]
+    for column, (label, colour) in enumerate(zip(labels, ("#1f77b4", "#d62728"))):
+        axes[0].plot(f, w[:, column], color=colour, linewidth=1.0, label=f"w {label} (mean over features)")
+    axes[0].set_ylabel("weight")
+    axes[0].legend(loc="best")
+    axes[0].set_title(title)
+    axes[1].plot(f, np.asarray(speed), color="black", linewidth=1.0)
+    axes[1].set_ylabel("speed [m/s]")
+    axes[2].plot(f, np.asarray(yaw_rate), color="#2ca02c", linewidth=1.0)
+    axes[2].set_ylabel("yaw rate [deg/s]")
+    axes[2].set_xlabel("frame")
+    for name, index in (marks or {}).items():
+        for ax in axes:
+            ax.axvline(f[index], color="grey", linestyle="--", linewidth=0.8)
+        axes[0].annotate(name, (f[index], 1.0), rotation=90, fontsize=8, va="top", ha="right", xycoords=("data", "axes fraction"))
+    for ax in axes:
+        ax.grid(True, linewidth=0.3)
+    fig.tight_layout()
+    fig.savefig(Path(path), format="png")

@@ -64,9 +64,10 @@ class OnlineAdapter:
         """Distance of the gate from its trained weights."""
         return float(torch.sqrt(sum(((p.detach() - a) ** 2).sum() for p, a in zip(self.parameters, self.anchor))))
 
-    def _objective(self, energy: Callable[[], Tensor], scale: float) -> Tensor:
+    def _objective(self, energy: Callable[[], Tensor] | Tensor, scale: float) -> Tensor:
         distance = sum(((p - a) ** 2).sum() for p, a in zip(self.parameters, self.anchor))
-        return energy() + self.config.pull * scale * distance / self.config.max_drift**2
+        value = energy if isinstance(energy, Tensor) else energy()
+        return value + self.config.pull * scale * distance / self.config.max_drift**2
 
     def _set(self, values: list[Tensor]) -> None:
         with torch.no_grad():
@@ -87,8 +88,9 @@ class OnlineAdapter:
         if overlap < config.min_overlap or config.steps == 0:
             return AdaptResult(float("nan"), float("nan"), 0, True)
         with torch.enable_grad():
-            e0 = float(energy().detach())
-            current = self._objective(energy, e0)
+            start_energy = energy()
+            e0 = float(start_energy.detach())
+            current = self._objective(start_energy, e0)
             kept = 0
             for _ in range(config.steps):
                 grads = torch.autograd.grad(current, self.parameters, allow_unused=True)

@@ -91,6 +91,17 @@ class CacheEntry:
         yield from self.parquet().iter_batches(batch_size=batch_size, columns=columns)
 
 
+def _split_columns(schema: pa.Schema) -> list[str] | bool:
+    """Columns whose values byte-stream-split encoding accepts (numbers, not strings or bools)."""
+    def numeric(t: pa.DataType) -> bool:
+        while pa.types.is_list(t) or pa.types.is_fixed_size_list(t):
+            t = t.value_type
+        return pa.types.is_floating(t) or pa.types.is_integer(t)
+
+    names = [f.name for f in schema if numeric(f.type)]
+    return True if len(names) == len(schema) else names
+
+
 class TableWriter:
     """Streams record batches of one schema into the entry's Parquet file, checked batch by batch.
 
@@ -109,7 +120,7 @@ class TableWriter:
             compression="zstd",
             compression_level=1,
             use_dictionary=False,
-            use_byte_stream_split=True,  # float columns compress far better split by byte
+            use_byte_stream_split=_split_columns(schema.arrow),  # float columns compress far better split by byte
             write_statistics=False,
         )
         self.rows = 0

@@ -25,7 +25,7 @@ from inaf_batch.sim.writers import write_poses_mcap
 from inaf_batch.stages.metrics import ground_truth
 from inaf_batch.stages.tables import fixed_column, fixed_values, poses_column
 
-TRAJECTORY_STAGES = ("odometry",)  # the last of these in the run gives the exported trajectory
+TRAJECTORY_STAGES = ("odometry", "backend")  # the last of these in the run gives the exported trajectory
 _PACKAGES = ("inaf-batch", "numpy", "pyarrow", "open3d", "scipy", "gtsam", "torch", "click")
 
 

@@ -45,7 +45,8 @@ def per_frame_errors(gt: np.ndarray, est: np.ndarray, delta: int) -> tuple[np.nd
 
 def compute(ctx: StageContext) -> None:
     scans = ctx.inputs["ingest"]
-    trajectory = ctx.inputs["odometry"].read_table(columns=["frame", "stamp", "pose"])
+    final = ctx.inputs.get("backend", ctx.inputs["odometry"])  # the optimised trajectory when there is one
+    trajectory = final.read_table(columns=["frame", "stamp", "pose"])
     truth = ground_truth(scans)
     schema = load_schema("frame_errors").arrow
     if truth is None:
@@ -70,7 +71,15 @@ def compute(ctx: StageContext) -> None:
             schema=schema,
         )
     )
-    ctx.output.meta["metrics"] = compute_metrics(gt, est, fps=None)
+    metrics = compute_metrics(gt, est, fps=None)
+    if "backend" in ctx.inputs:
+        odometry = sensor_to_reference(poses_column(ctx.inputs["odometry"].read_table(columns=["pose"]), "pose"), scans.meta["sensor_to_gt"], gt[0])
+        before = compute_metrics(gt, odometry, fps=None)
+        backend = ctx.inputs["backend"].meta
+        metrics.update({"odometry_ate_rmse_m": before["ate_rmse_m"], "odometry_t_err_pct": before["t_err_pct"],
+                        "odometry_r_err_deg_per_100m": before["r_err_deg_per_100m"],
+                        "loops_accepted": backend.get("loops_accepted"), "loops_rejected": backend.get("loops_rejected")})
+    ctx.output.meta["metrics"] = metrics
 
 
 STAGE = register(
@@ -78,6 +87,7 @@ STAGE = register(
         name="metrics",
         version=1,
         inputs=("ingest", "odometry"),
+        optional_inputs=("backend",),
         config_type=MetricsConfig,
         schema="frame_errors",
         compute=compute,

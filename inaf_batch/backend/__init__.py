@@ -1,0 +1,1 @@
+"""SLAM backend: Scan Context loop detection and the gtsam pose graph."""

@@ -1,0 +1,91 @@
+"""loops: Scan Context loop candidates of every scan among the older ones, each under the
+distance cap verified by ICP seeded with Scan Context's yaw. The table keeps every candidate and
+its verdict; the backend stage picks from it with its own threshold, so a new threshold re-runs
+only the backend."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+
+from inaf_batch.dag import Stage, StageContext, register
+from inaf_batch.prefetch import prefetch
+from inaf_batch.schemas import load_schema
+from inaf_batch.stages.tables import fixed_column, iter_points
+
+
+@dataclass(frozen=True)
+class LoopsConfig:
+    rings: int = 20
+    sectors: int = 60
+    max_radius: float = 80.0
+    exclude_recent: int = 50  # frames: the most recent are never candidates
+    candidates: int = 10  # ring-key neighbours re-ranked by the column-shift distance
+    tree_every: int = 10  # frames between rebuilds of the ring-key tree
+    verify_below: float = 0.4  # candidates closer than this are verified by ICP (the backend's threshold is lower)
+    verify_voxel: float = 1.0
+    min_fitness: float = 0.4
+    max_rmse: float = 0.3
+    kept_voxel: float = 1.0  # scans kept for verification, downsampled (about 100 kB a scan)
+
+
+def compute(ctx: StageContext) -> None:
+    from inaf_batch.backend.scan_context import ScanContextConfig, ScanContextDatabase
+    from inaf_batch.backend.verify import VerifyConfig, verify
+    from inaf_batch.registration.voxel_map import voxel_down_sample
+
+    c: LoopsConfig = ctx.config
+    database = ScanContextDatabase(ScanContextConfig(rings=c.rings, sectors=c.sectors, max_radius=c.max_radius,
+                                                     exclude_recent=c.exclude_recent, candidates=c.candidates, tree_every=c.tree_every))
+    check = VerifyConfig(voxel_size=c.verify_voxel, min_fitness=c.min_fitness, max_rmse=c.max_rmse)
+    scans = ctx.inputs["ingest"]
+    kept: list[np.ndarray] = []
+    rows: list[dict] = []
+    for index, (_, _, points, _) in enumerate(ctx.progress(prefetch(iter_points(scans), depth=2), scans.rows, "loops")):
+        kept.append(voxel_down_sample(np.asarray(points[:, :3], dtype=np.float64), 0.5 * c.kept_voxel).astype(np.float32))
+        candidate = database.add(index, points)
+        if candidate is None:
+            continue
+        row = {"query": index, "match": int(candidate.match), "distance": float(candidate.distance), "yaw": float(candidate.yaw),
+               "fitness": None, "rmse": None, "verified": False, "reason": f"distance over {c.verify_below}", "relative": None}
+        if candidate.distance < c.verify_below:
+            # Scan Context gives the match sensor's yaw relative to the query: the query sits at -yaw in the match's frame
+            result = verify(kept[index], kept[candidate.match], -candidate.yaw, check)
+            row.update(fitness=result.fitness, rmse=result.rmse, verified=result.accepted, reason=result.reason,
+                       relative=result.relative.reshape(-1))
+        rows.append(row)
+    ctx.output.write_table(_table(rows))
+    ctx.output.meta.update({"candidates": len(rows), "verified": sum(r["verified"] for r in rows)})
+
+
+def _table(rows: list[dict]) -> pa.Table:
+    relative = np.stack([r["relative"] if r["relative"] is not None else np.full(16, np.nan) for r in rows]) if rows else np.zeros((0, 16))
+    return pa.table(
+        {
+            "query": pa.array([r["query"] for r in rows], type=pa.int32()),
+            "match": pa.array([r["match"] for r in rows], type=pa.int32()),
+            "distance": pa.array([r["distance"] for r in rows], type=pa.float64()),
+            "yaw": pa.array([r["yaw"] for r in rows], type=pa.float64()),
+            "fitness": pa.array([r["fitness"] for r in rows], type=pa.float64()),
+            "rmse": pa.array([r["rmse"] for r in rows], type=pa.float64()),
+            "verified": pa.array([r["verified"] for r in rows], type=pa.bool_()),
+            "reason": pa.array([r["reason"] for r in rows], type=pa.string()),
+            "relative": fixed_column(relative, 16, nulls=np.array([r["relative"] is None for r in rows], dtype=bool)),
+        },
+        schema=load_schema("loops").arrow,
+    )
+
+
+STAGE = register(
+    Stage(
+        name="loops",
+        version=1,
+        inputs=("ingest",),
+        config_type=LoopsConfig,
+        schema="loops",
+        compute=compute,
+        doc="Scan Context loop candidates, verified by ICP seeded with their yaw",
+    )
+)

@@ -1,0 +1,63 @@
+"""The backend stages on a simulated drive that comes back to its start: Scan Context finds the
+revisit, ICP verifies it, gtsam closes the loop; a backend-only re-run with another threshold
+recomputes only the backend and the metrics. And the yaw hand-off from Scan Context to the
+verification ICP on a real scan turned in place."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import inaf_batch
+from inaf_batch.backend.scan_context import ScanContextConfig, descriptor, distance, yaw_from_shift
+from inaf_batch.backend.verify import verify, yaw_matrix
+from inaf_batch.simulate import simulate
+from inaf_batch.sources.kitti import read_bin
+from tests.conftest import REAL_KITTI
+
+
+@pytest.fixture(scope="module")
+def loop_drive(tmp_path_factory):
+    root = tmp_path_factory.mktemp("loop")
+    simulate("loop", root, frames="0:300", fmt="kitti", seed=4, sequence="00")
+    return root
+
+
+def test_scan_context_yaw_seeds_the_verification(tmp_path):
+    scan = read_bin(REAL_KITTI / "sequences/00/velodyne/000000.bin")
+    turned = scan.copy()
+    turned[:, :3] = scan[:, :3] @ yaw_matrix(np.radians(60))[:3, :3].T  # the sensor turned by -60 deg
+    config = ScanContextConfig()
+    _, shift = distance(descriptor(turned, config), descriptor(scan, config))
+    yaw = yaw_from_shift(shift, config.sectors)
+    result = verify(turned, scan, -yaw)
+    assert result.accepted, result.reason
+    recovered = np.degrees(np.arctan2(result.relative[1, 0], result.relative[0, 0]))
+    assert abs(recovered - (-60.0)) < 0.5  # the turned scan's points sit rotated back by -60 deg in the original's frame
+
+
+def test_loop_is_found_verified_and_closed_and_backend_reruns_alone(loop_drive, tmp_path):
+    cache = tmp_path / "cache"
+    first = inaf_batch.run(loop_drive, sequence="00", pipeline="icp_lc", out=tmp_path / "run", cache_dir=cache)
+    metrics = first.metrics
+    assert metrics["loops_accepted"] >= 1 and metrics["odometry_ate_rmse_m"] is not None
+    from inaf_batch.cache import CacheStore
+
+    store = CacheStore(cache)
+    keys = {r.name: r.key for r in first.records}
+    loops = store.lookup("loops", keys["loops"]).read_table().to_pydict()
+    verified = [(q, m) for q, m, ok in zip(loops["query"], loops["match"], loops["verified"]) if ok]
+    assert any(q >= 280 and m <= 10 for q, m in verified)  # the end revisits the start
+    backend = store.lookup("backend", keys["backend"]).meta
+    assert backend["final_error"] < backend["initial_error"]
+
+    again = inaf_batch.run(loop_drive, sequence="00", pipeline="icp_lc", out=tmp_path / "rerun", cache_dir=cache,
+                           only="backend", overrides={"backend.loop_threshold": 0.0})
+    computed = [r.name for r in again.records if not r.cached]
+    assert computed == ["backend", "metrics"]
+    assert again.metrics["loops_accepted"] == 0
+    final = np.loadtxt(tmp_path / "rerun" / "trajectory_kitti.txt")
+    assert json.loads((tmp_path / "rerun" / "metrics.json").read_text())["ate_rmse_m"] == pytest.approx(metrics["odometry_ate_rmse_m"], rel=1e-6)
+    assert final.shape == (300, 12)

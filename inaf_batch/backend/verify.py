@@ -37,12 +37,17 @@ def yaw_matrix(yaw: float) -> np.ndarray:
     return pose
 
 
-def verify(query: np.ndarray, match: np.ndarray, yaw: float, config: VerifyConfig = VerifyConfig()) -> Verification:
-    """Register ``query`` (sensor frame) onto ``match`` (sensor frame) from a rotation by ``yaw``."""
+def verify(query: np.ndarray, match: np.ndarray, yaw: float, config: VerifyConfig = VerifyConfig(),
+           translation: np.ndarray | None = None) -> Verification:
+    """Register ``query`` (sensor frame) onto ``match`` (sensor frame) from a rotation by ``yaw``
+    (and, when given, the odometry's estimate of the query's position in the match's frame)."""
     target = VoxelHashMap(config.voxel_size, max_distance=200.0, max_points_per_voxel=20, num_threads=1)
     target.update(voxel_down_sample(np.asarray(match[:, :3], dtype=np.float64), 0.5 * config.voxel_size), origin=np.zeros(3))
     source = voxel_down_sample(np.asarray(query[:, :3], dtype=np.float64), config.voxel_size)
-    pose, quality = align_point_to_plane(source, target, yaw_matrix(yaw), max_correspondence_distance=config.max_correspondence,
+    seed = yaw_matrix(yaw)
+    if translation is not None:
+        seed[:3, 3] = translation
+    pose, quality = align_point_to_plane(source, target, seed, max_correspondence_distance=config.max_correspondence,
                                          kernel="tukey", kernel_scale=0.5 * config.max_correspondence, max_iterations=config.iterations,
                                          convergence=1e-4)
     fitness, rmse = float(quality.fitness), float(quality.inlier_rmse)

@@ -22,7 +22,7 @@ NO_PAIRS_ERRORS = (1.0, 1.0, 4.0)
 @dataclass(frozen=True)
 class AlignmentStageConfig:
     pairs: int = 512  # correspondences kept per scan pair
-    cloud_points: int = 20_000  # each scan subsampled to this before the KD-trees (speed)
+    cloud_points: int = 10_000  # each scan subsampled to this before the KD-trees (speed: 8 ms a pair)
     max_distance: float = 1.0  # m, correspondence gate at the ICP estimate
     normal_neighbours: int = 10
     min_pairs: int = 50

@@ -1,5 +1,6 @@
 """loops: Scan Context loop candidates of every scan among the older ones, each under the
-distance cap verified by ICP seeded with Scan Context's yaw. The table keeps every candidate and
+distance cap verified by ICP seeded with Scan Context's yaw and the odometry's position, and
+refused when it lands further from the odometry's guess than the drift since could explain. The table keeps every candidate and
 its verdict; the backend stage picks from it with its own threshold, so a new threshold re-runs
 only the backend."""
 
@@ -13,7 +14,7 @@ import pyarrow as pa
 from inaf_batch.dag import Stage, StageContext, register
 from inaf_batch.prefetch import prefetch
 from inaf_batch.schemas import load_schema
-from inaf_batch.stages.tables import fixed_column, iter_points
+from inaf_batch.stages.tables import fixed_column, iter_points, poses_column
 
 
 @dataclass(frozen=True)
@@ -29,6 +30,8 @@ class LoopsConfig:
     min_fitness: float = 0.4
     max_rmse: float = 0.3
     kept_voxel: float = 1.0  # scans kept for verification, downsampled (about 100 kB a scan)
+    max_disagreement: float = 3.0  # m: a verified loop further than this (plus drift_share of the path between the two scans) from the odometry's guess is refused
+    drift_share: float = 0.02  # of the path driven between match and query: the odometry drift a loop may correct
 
 
 def compute(ctx: StageContext) -> None:
@@ -41,6 +44,8 @@ def compute(ctx: StageContext) -> None:
                                                      exclude_recent=c.exclude_recent, candidates=c.candidates, tree_every=c.tree_every))
     check = VerifyConfig(voxel_size=c.verify_voxel, min_fitness=c.min_fitness, max_rmse=c.max_rmse)
     scans = ctx.inputs["ingest"]
+    odometry = poses_column(ctx.inputs["odometry"].read_table(columns=["pose"]), "pose")
+    travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(odometry[:, :3, 3], axis=0), axis=1))])
     kept: list[np.ndarray] = []
     rows: list[dict] = []
     for index, (_, _, points, _) in enumerate(ctx.progress(prefetch(iter_points(scans), depth=2), scans.rows, "loops")):
@@ -51,9 +56,14 @@ def compute(ctx: StageContext) -> None:
         row = {"query": index, "match": int(candidate.match), "distance": float(candidate.distance), "yaw": float(candidate.yaw),
                "fitness": None, "rmse": None, "verified": False, "reason": f"distance over {c.verify_below}", "relative": None}
         if candidate.distance < c.verify_below:
-            # Scan Context gives the match sensor's yaw relative to the query: the query sits at -yaw in the match's frame
-            result = verify(kept[index], kept[candidate.match], -candidate.yaw, check)
-            row.update(fitness=result.fitness, rmse=result.rmse, verified=result.accepted, reason=result.reason,
+            # Scan Context gives the match sensor's yaw relative to the query: the query sits at -yaw in the
+            # match's frame; where it sits, the odometry says (its drift is what the loop corrects)
+            guess = np.linalg.inv(odometry[candidate.match]) @ odometry[index]
+            result = verify(kept[index], kept[candidate.match], -candidate.yaw, check, translation=guess[:3, 3])
+            allowed = c.max_disagreement + c.drift_share * (travelled[index] - travelled[candidate.match])
+            off = float(np.linalg.norm(result.relative[:3, 3] - guess[:3, 3]))
+            reason = result.reason or (f"{off:.1f} m from the odometry's guess (allowed {allowed:.1f} m)" if off > allowed else "")
+            row.update(fitness=result.fitness, rmse=result.rmse, verified=not reason, reason=reason,
                        relative=result.relative.reshape(-1))
         rows.append(row)
     ctx.output.write_table(_table(rows))
@@ -82,7 +92,7 @@ STAGE = register(
     Stage(
         name="loops",
         version=1,
-        inputs=("ingest",),
+        inputs=("ingest", "odometry"),
         config_type=LoopsConfig,
         schema="loops",
         compute=compute,

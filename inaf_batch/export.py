@@ -86,9 +86,13 @@ def export_run(
     if metrics_entry is not None and metrics_entry.meta.get("metrics") is not None:
         metrics = dict(metrics_entry.meta["metrics"])
         metrics["fps"] = throughput(records, metrics["frames"])
-        _export_metrics(out, metrics, scans, entries[trajectory_stage], context.get("title", "run"))
+        edges = entries["backend"].meta.get("loop_edges") if "backend" in entries else None
+        _export_metrics(out, metrics, scans, entries[trajectory_stage], context.get("title", "run"), edges)
         manifest.setdefault("outputs", []).extend(["metrics.json", "metrics.md", "trajectory.png"])
         manifest["metrics"] = {k: metrics[k] for k in ("t_err_pct", "r_err_deg_per_100m", "ate_rmse_m", "fps")}
+    if "map" in entries:
+        manifest.setdefault("outputs", []).extend(_export_map(out, entries["map"]))
+        manifest["map_frame"] = "sensor frame of the first scan"
     fusion = entries.get("fusion")
     if fusion is not None and trajectory_stage is not None and _export_fusion_weights(out, fusion, entries[trajectory_stage], entries.get("alignment"), context.get("title", "run")):
         manifest.setdefault("outputs", []).append("fusion_weights.png")
@@ -142,12 +146,33 @@ def _export_trajectory(out: Path, scans: CacheEntry, trajectory: CacheEntry) -> 
     write_poses_mcap(stamps, poses, out / "result.mcap", frame_id=f"inaf_{frame}")
 
 
-def _export_metrics(out: Path, metrics: dict[str, Any], scans: CacheEntry, trajectory: CacheEntry, title: str) -> None:
+def _export_map(out: Path, cloud: CacheEntry) -> list[str]:
+    """map.ply and map.pcd (Open3D, with intensity) from the map stage's table."""
+    import open3d as o3d
+
+    table = cloud.read_table()
+    xyz = np.column_stack([table.column(c).to_numpy() for c in ("x", "y", "z")]).astype(np.float32)
+    pcd = o3d.t.geometry.PointCloud()
+    pcd.point.positions = o3d.core.Tensor(xyz)
+    pcd.point.intensity = o3d.core.Tensor(table.column("intensity").to_numpy().astype(np.float32).reshape(-1, 1))
+    written = []
+    for name in ("map.ply", "map.pcd"):
+        def write(tmp: Path) -> None:
+            if not o3d.t.io.write_point_cloud(str(tmp), pcd):
+                raise OSError(f"Open3D could not write {tmp}")
+
+        _atomic(out / name, write)
+        written.append(name)
+    return written
+
+
+def _export_metrics(out: Path, metrics: dict[str, Any], scans: CacheEntry, trajectory: CacheEntry, title: str,
+                    loop_edges: list | None = None) -> None:
     _, poses, gt = _estimate(scans, trajectory)
     _write_text(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
     _write_text(out / "metrics.md", metrics_markdown(metrics, title))
     # KITTI's camera frame has y down and z forward; every other ground truth here is z up
     plane = ("x", "z") if scans.meta.get("gt_frame") == "camera" else ("x", "y")
-    _atomic(out / "trajectory.png", lambda tmp: plot_top_view(gt, poses, tmp, title, plane=plane))
+    _atomic(out / "trajectory.png", lambda tmp: plot_top_view(gt, poses, tmp, title, plane=plane, edges=loop_edges))
     if metrics.get("segments"):
         _atomic(out / "segment_errors.png", lambda tmp: plot_segment_errors(metrics["per_length"], tmp))

@@ -53,10 +53,19 @@ def test_loop_is_found_verified_and_closed_and_backend_reruns_alone(loop_drive, 
     backend = store.lookup("backend", keys["backend"]).meta
     assert backend["final_error"] < backend["initial_error"]
 
+    import open3d as o3d
+
+    rows = store.lookup("map", keys["map"]).rows
+    for name in ("map.ply", "map.pcd"):
+        cloud = o3d.t.io.read_point_cloud(str(tmp_path / "run" / name))
+        assert cloud.point.positions.shape[0] == rows > 10_000
+        intensity = cloud.point.intensity.numpy()
+        assert intensity.shape == (rows, 1) and 0 < intensity.mean() < 1
+
     again = inaf_batch.run(loop_drive, sequence="00", pipeline="icp_lc", out=tmp_path / "rerun", cache_dir=cache,
                            only="backend", overrides={"backend.loop_threshold": 0.0})
     computed = [r.name for r in again.records if not r.cached]
-    assert computed == ["backend", "metrics"]
+    assert computed == ["backend", "map", "metrics"]
     assert again.metrics["loops_accepted"] == 0
     final = np.loadtxt(tmp_path / "rerun" / "trajectory_kitti.txt")
     assert json.loads((tmp_path / "rerun" / "metrics.json").read_text())["ate_rmse_m"] == pytest.approx(metrics["odometry_ate_rmse_m"], rel=1e-6)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -124,8 +124,10 @@ def plot_top_view(
     path: str | Path,
     title: str,
     plane: tuple[str, str] = ("x", "z"),
+    edges: Sequence[Sequence[int]] | None = None,
 ) -> None:
-    """Bird's-eye PNG of ground truth and estimate, as the devkit's path plots.
+    """Bird's-eye PNG of ground truth and estimate, as the devkit's path plots; ``edges``
+    (pairs of frame indices, the accepted loop closures) are drawn between estimated poses.
 
     The default plane ``("x", "z")`` is the ground plane of KITTI's camera frame (y points
     down); use ``("x", "y")`` for LiDAR-frame poses. The start is marked, axes have equal scale.
@@ -141,6 +143,9 @@ def plot_top_view(
     if est_poses is not None:
         est = np.asarray(est_poses, dtype=np.float64)
         ax.plot(est[:, i, 3], est[:, j, 3], color="#1f77b4", linewidth=1.2, label="Estimate")
+        for k, (a, b) in enumerate(edges or []):
+            ax.plot([est[a, i, 3], est[b, i, 3]], [est[a, j, 3], est[b, j, 3]], color="#2ca02c", linewidth=0.8,
+                    label="Loop closures" if k == 0 else None)
     ax.plot([gt[0, i, 3]], [gt[0, j, 3]], linestyle="none", marker="s", markersize=8,
             markerfacecolor="none", markeredgecolor="black", markeredgewidth=2, label="Sequence start")
     ax.set_aspect("equal", adjustable="datalim")

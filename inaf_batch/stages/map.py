@@ -1,0 +1,55 @@
+"""map: the scans placed by the final trajectory (the backend's optimised one when the pipeline
+has it), one point per ``voxel``, streamed scan by scan. Exported as map.ply and map.pcd."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import pyarrow as pa
+
+from inaf_batch.dag import Stage, StageContext, register
+from inaf_batch.prefetch import prefetch
+from inaf_batch.schemas import load_schema
+from inaf_batch.stages.tables import iter_points, poses_column
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    voxel: float = 0.25  # m
+    max_range: float = 60.0  # m: far returns are sparse and noisy
+
+    def __post_init__(self) -> None:
+        if self.voxel <= 0 or self.max_range <= 0:
+            raise ValueError("voxel and max_range must be positive")
+
+
+def compute(ctx: StageContext) -> None:
+    import numpy as np
+
+    from inaf_batch.mapping import VoxelMap
+
+    trajectory = ctx.inputs.get("backend", ctx.inputs["odometry"])
+    poses = poses_column(trajectory.read_table(columns=["pose"]), "pose")
+    scans = ctx.inputs["ingest"]
+    voxels = VoxelMap(ctx.config.voxel)
+    for index, (_, _, points, _) in enumerate(ctx.progress(prefetch(iter_points(scans, with_intensity=True), depth=2), scans.rows, "map")):
+        near = np.linalg.norm(points[:, :3], axis=1) <= ctx.config.max_range
+        voxels.add(points[near], poses[index])
+    cloud = voxels.points()
+    ctx.output.write_table(pa.table({name: pa.array(cloud[:, i], type=pa.float32()) for i, name in enumerate(("x", "y", "z", "intensity"))},
+                                    schema=load_schema("map").arrow))
+    ctx.output.meta.update({"points": int(len(cloud)), "voxel": ctx.config.voxel, "from": "backend" if "backend" in ctx.inputs else "odometry"})
+
+
+STAGE = register(
+    Stage(
+        name="map",
+        version=1,
+        inputs=("ingest", "odometry"),
+        optional_inputs=("backend",),
+        config_type=MapConfig,
+        schema="map",
+        compute=compute,
+        doc="voxelised global map from the final trajectory",
+    )
+)

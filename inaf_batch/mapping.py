@@ -1,5 +1,7 @@
 """A global point map built scan by scan: one point per voxel (the first seen), so memory grows
-with the mapped volume, not with the number of scans."""
+with the mapped volume, not with the number of scans. New voxels are merged into the map every
+``merge_every`` scans, so the sorted set of occupied voxels is rebuilt dozens of times a drive,
+not once a scan."""
 
 from __future__ import annotations
 
@@ -9,30 +11,39 @@ _OFFSET = 1 << 20  # voxel indices shifted to be non-negative, 21 bits an axis
 
 
 class VoxelMap:
-    def __init__(self, voxel: float) -> None:
-        if voxel <= 0:
-            raise ValueError("voxel must be positive")
+    def __init__(self, voxel: float, merge_every: int = 32) -> None:
+        if voxel <= 0 or merge_every < 1:
+            raise ValueError("voxel must be positive and merge_every at least 1")
         self.voxel = float(voxel)
-        self._keys = np.zeros(0, dtype=np.int64)  # sorted
+        self.merge_every = merge_every
+        self._keys = np.zeros(0, dtype=np.int64)  # sorted, the merged voxels
         self._chunks: list[np.ndarray] = []
+        self._pending: list[tuple[np.ndarray, np.ndarray]] = []
 
     def _keys_of(self, xyz: np.ndarray) -> np.ndarray:
         index = np.floor(xyz / self.voxel).astype(np.int64) + _OFFSET
         return (index[:, 0] << 42) | (index[:, 1] << 21) | index[:, 2]
 
-    def add(self, points: np.ndarray, pose: np.ndarray) -> int:
-        """Insert (N, 4) sensor-frame points (x, y, z, intensity) at ``pose``; returns how many new voxels."""
+    def add(self, points: np.ndarray, pose: np.ndarray) -> None:
+        """Insert (N, 4) sensor-frame points (x, y, z, intensity) at ``pose``."""
         world = points[:, :3].astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]
-        keys = self._keys_of(world)
-        keys, first = np.unique(keys, return_index=True)  # one per voxel within the scan
+        keys, first = np.unique(self._keys_of(world), return_index=True)  # one per voxel within the scan
+        self._pending.append((keys, np.column_stack([world[first], points[first, 3]]).astype(np.float32)))
+        if len(self._pending) >= self.merge_every:
+            self._merge()
+
+    def _merge(self) -> None:
+        if not self._pending:
+            return
+        keys = np.concatenate([k for k, _ in self._pending])
+        rows = np.concatenate([p for _, p in self._pending])
+        self._pending = []
+        keys, first = np.unique(keys, return_index=True)  # the earliest scan's point per voxel
         fresh = ~np.isin(keys, self._keys, assume_unique=True)
-        if not fresh.any():
-            return 0
         self._keys = np.union1d(self._keys, keys[fresh])
-        rows = first[fresh]
-        self._chunks.append(np.column_stack([world[rows], points[rows, 3]]).astype(np.float32))
-        return int(fresh.sum())
+        self._chunks.append(rows[np.sort(first[fresh])])
 
     def points(self) -> np.ndarray:
         """(M, 4) float32 x, y, z, intensity."""
+        self._merge()
         return np.concatenate(self._chunks) if self._chunks else np.zeros((0, 4), np.float32)

@@ -70,3 +70,23 @@ def test_loop_is_found_verified_and_closed_and_backend_reruns_alone(loop_drive, 
     final = np.loadtxt(tmp_path / "rerun" / "trajectory_kitti.txt")
     assert json.loads((tmp_path / "rerun" / "metrics.json").read_text())["ate_rmse_m"] == pytest.approx(metrics["odometry_ate_rmse_m"], rel=1e-6)
     assert final.shape == (300, 12)
+
+
+def test_voxel_map_keeps_the_first_point_of_each_voxel_across_merges():
+    from inaf_batch.mapping import VoxelMap
+
+    rng = np.random.default_rng(0)
+    scans = [np.column_stack([rng.uniform(-5, 5, (500, 3)), np.full(500, float(k))]).astype(np.float32) for k in range(7)]
+    reference = VoxelMap(1.0, merge_every=1)
+    batched = VoxelMap(1.0, merge_every=3)
+    for k, scan in enumerate(scans):
+        pose = np.eye(4)
+        pose[0, 3] = 0.5 * k
+        reference.add(scan, pose)
+        batched.add(scan, pose)
+    a, b = reference.points(), batched.points()
+    order = lambda p: p[np.lexsort(np.floor(p[:, :3]).T)]  # noqa: E731
+    np.testing.assert_array_equal(order(a), order(b))
+    keys = np.floor(a[:, :3]).astype(int)
+    assert len(np.unique(keys, axis=0)) == len(a)  # one point per voxel
+    assert a[:, 3].min() == 0.0  # the first scan's points kept where later scans revisit

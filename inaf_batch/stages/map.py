@@ -15,7 +15,7 @@ from inaf_batch.stages.tables import iter_points, poses_column
 
 @dataclass(frozen=True)
 class MapConfig:
-    voxel: float = 0.25  # m
+    voxel: float = 0.5  # m
     max_range: float = 60.0  # m: far returns are sparse and noisy
 
     def __post_init__(self) -> None:

@@ -21,7 +21,7 @@ from inaf_batch.dag import StageRecord
 from inaf_batch.evaluation.report import metrics_markdown, plot_segment_errors, plot_top_view
 from inaf_batch.evaluation.trajectory_io import write_kitti, write_tum
 from inaf_batch.geometry.frames import sensor_to_reference
-from inaf_batch.sim.writers import write_poses_mcap
+from inaf_batch.sim.writers import write_result_mcap
 from inaf_batch.stages.metrics import ground_truth
 from inaf_batch.stages.tables import fixed_column, fixed_values, poses_column
 
@@ -80,7 +80,8 @@ def export_run(
     trajectory_stage = next((name for name in reversed(TRAJECTORY_STAGES) if name in entries), None)
     if scans is not None and trajectory_stage is not None:
         manifest["trajectory_frame"] = scans.meta.get("gt_frame") or "sensor"
-        _export_trajectory(out, scans, entries[trajectory_stage])
+        odometry = entries.get("odometry") if trajectory_stage != "odometry" else None
+        _export_trajectory(out, scans, entries[trajectory_stage], odometry, entries.get("map"))
         manifest["outputs"] = ["trajectory_kitti.txt", "trajectory_tum.txt", "trajectory.parquet", "result.mcap"]
     metrics_entry = entries.get("metrics")
     if metrics_entry is not None and metrics_entry.meta.get("metrics") is not None:
@@ -132,7 +133,8 @@ def _estimate(scans: CacheEntry, trajectory: CacheEntry) -> tuple[pa.Table, np.n
     return table, poses, gt
 
 
-def _export_trajectory(out: Path, scans: CacheEntry, trajectory: CacheEntry) -> None:
+def _export_trajectory(out: Path, scans: CacheEntry, trajectory: CacheEntry, odometry: CacheEntry | None = None,
+                       cloud: CacheEntry | None = None) -> None:
     table, poses, _ = _estimate(scans, trajectory)
     stamps = table.column("stamp").to_numpy()
     _atomic(out / "trajectory_kitti.txt", lambda tmp: write_kitti(tmp, poses))
@@ -143,7 +145,14 @@ def _export_trajectory(out: Path, scans: CacheEntry, trajectory: CacheEntry) -> 
         metadata={b"frame": frame.encode(), b"layout": b"pose: row-major 4x4"},
     )
     _atomic(out / "trajectory.parquet", lambda tmp: pq.write_table(exported, tmp, compression="zstd"))
-    write_poses_mcap(stamps, poses, out / "result.mcap", frame_id=f"inaf_{frame}")
+    before = None if odometry is None else _estimate(scans, odometry)[1]
+    points = None
+    if cloud is not None:  # map points from the first scan's sensor frame into the trajectory's
+        table_map = cloud.read_table()
+        xyz = np.column_stack([table_map.column(c).to_numpy() for c in ("x", "y", "z")]).astype(np.float64)
+        to_reference = poses[0] @ np.asarray(scans.meta["sensor_to_gt"], dtype=np.float64).reshape(4, 4)
+        points = np.column_stack([xyz @ to_reference[:3, :3].T + to_reference[:3, 3], table_map.column("intensity").to_numpy()])
+    write_result_mcap(stamps, poses, out / "result.mcap", frame_id=f"inaf_{frame}", odometry_poses=before, map_points=points)
 
 
 def _export_map(out: Path, cloud: CacheEntry) -> list[str]:

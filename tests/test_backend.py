@@ -62,6 +62,16 @@ def test_loop_is_found_verified_and_closed_and_backend_reruns_alone(loop_drive, 
         intensity = cloud.point.intensity.numpy()
         assert intensity.shape == (rows, 1) and 0 < intensity.mean() < 1
 
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([tmp_path / "run" / "result.mcap"]) as reader:
+        counts = {name: info.msgcount for name, info in reader.topics.items()}
+        assert counts["/inaf/optimized"] == counts["/inaf/odometry"] == counts["/tf"] == 300 and counts["/inaf/map"] == 1
+        connection = next(c for c in reader.connections if c.topic == "/inaf/map")
+        _, _, raw = next(reader.messages(connections=[connection]))
+        cloud = reader.deserialize(raw, connection.msgtype)
+        assert cloud.width == rows and cloud.header.frame_id == "map"
+
     again = inaf_batch.run(loop_drive, sequence="00", pipeline="icp_lc", out=tmp_path / "rerun", cache_dir=cache,
                            only="backend", overrides={"backend.loop_threshold": 0.0})
     computed = [r.name for r in again.records if not r.cached]

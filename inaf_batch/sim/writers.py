@@ -24,7 +24,7 @@ import os
 import re
 import shutil
 import tempfile
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -561,3 +561,43 @@ def write_poses_mcap(
                 count += 1
             writer.finish()
     return WriteSummary(Path(path), "mcap", 0, count)
+
+
+def write_result_mcap(
+    stamps: Sequence[float],
+    poses: np.ndarray,
+    path: Path | str,
+    *,
+    frame_id: str = "inaf_estimate",
+    world_frame: str = "map",
+    odometry_poses: np.ndarray | None = None,
+    map_points: np.ndarray | None = None,
+) -> WriteSummary:
+    """A run's result as a bare ``.mcap`` for Foxglove: the final trajectory as PoseStamped on
+    ``/inaf/odometry`` (or, when a backend optimised it, on ``/inaf/optimized`` with the odometry
+    before it on ``/inaf/odometry``) and as ``/tf``; the map, when given ((M, 4) x, y, z,
+    intensity in ``world_frame``), as one PointCloud2 on ``/inaf/map``."""
+    from mcap_ros2.writer import Writer
+
+    final_topic = "/inaf/optimized" if odometry_poses is not None else "/inaf/odometry"
+    sink_topics = _Topics("/inaf/map", final_topic, "/tf", frame_id, world_frame)
+    with _staged_output(path, True) as staged:
+        with open(staged, "wb") as stream:
+            writer = Writer(stream)
+            sink = _McapRos2Sink(writer, sink_topics)
+            for index, (stamp, pose) in enumerate(zip(stamps, poses)):
+                sec, nanosec = _sec_nanosec(float(stamp))
+                ns = sec * 1_000_000_000 + nanosec
+                sink.pose(index, (sec, nanosec), ns, np.asarray(pose, dtype=np.float64))
+                if odometry_poses is not None:
+                    (tx, ty, tz), (qx, qy, qz, qw) = _translation_quaternion(np.asarray(odometry_poses[index], dtype=np.float64))
+                    sink._write("/inaf/odometry", POSE_STAMPED, {"header": sink._header((sec, nanosec), world_frame), "pose": {
+                        "position": {"x": tx, "y": ty, "z": tz}, "orientation": {"x": qx, "y": qy, "z": qz, "w": qw}}}, ns)
+            if map_points is not None and len(stamps):
+                sec, nanosec = _sec_nanosec(float(stamps[-1]))
+                cloud = encode(np.asarray(map_points, dtype=np.float32), layout="xyzi")
+                map_sink = _McapRos2Sink(writer, _Topics("/inaf/map", final_topic, "/tf", world_frame, world_frame))
+                map_sink.schemas = sink.schemas
+                map_sink.cloud(0, (sec, nanosec), sec * 1_000_000_000 + nanosec, cloud)
+            writer.finish()
+    return WriteSummary(Path(path), "mcap", 0 if map_points is None else 1, len(stamps))

@@ -33,7 +33,7 @@ class AdaptConfig:
     max_drift: float = 0.5  # the gate stays within this distance of its trained weights
     pull: float = 0.01  # cost of reaching max_drift, as a share of the frame's energy
     min_overlap: float = 0.5  # skip frames whose correspondences cover less of the scan
-    halvings: int = 2  # tries of a smaller step before giving up on a frame
+    halvings: int = 4  # tries of a smaller step before giving up on a frame
 
     def __post_init__(self) -> None:
         if self.steps < 0 or self.step <= 0 or self.max_drift <= 0 or self.pull < 0 or not 0 <= self.min_overlap <= 1 or self.halvings < 0:

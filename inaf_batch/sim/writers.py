@@ -534,35 +534,6 @@ def write_bag2(
     return WriteSummary(Path(path), f"bag2-{storage}", count, poses)
 
 
-def write_poses_mcap(
-    stamps: Iterable[float],
-    poses: Iterable[np.ndarray],
-    path: Path | str,
-    *,
-    pose_topic: str = "/inaf/odometry",
-    tf_topic: str = "/tf",
-    frame_id: str = "inaf_estimate",
-    world_frame: str = "map",
-    overwrite: bool = True,
-) -> WriteSummary:
-    """A trajectory alone as a bare ``.mcap``: PoseStamped on `pose_topic` and the same transform
-    on `tf_topic` (world_frame -> frame_id), for a run's result file that Foxglove opens."""
-    from mcap_ros2.writer import Writer
-
-    sink_topics = _Topics("", pose_topic, tf_topic, frame_id, world_frame)
-    count = 0
-    with _staged_output(path, overwrite) as staged:
-        with open(staged, "wb") as stream:
-            writer = Writer(stream)
-            sink = _McapRos2Sink(writer, sink_topics)
-            for index, (stamp, pose) in enumerate(zip(stamps, poses)):
-                sec, nanosec = _sec_nanosec(float(stamp))
-                sink.pose(index, (sec, nanosec), sec * 1_000_000_000 + nanosec, np.asarray(pose, dtype=np.float64))
-                count += 1
-            writer.finish()
-    return WriteSummary(Path(path), "mcap", 0, count)
-
-
 def write_result_mcap(
     stamps: Sequence[float],
     poses: np.ndarray,

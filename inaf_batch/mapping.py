@@ -21,14 +21,15 @@ class VoxelMap:
         self._pending: list[tuple[np.ndarray, np.ndarray]] = []
 
     def _keys_of(self, xyz: np.ndarray) -> np.ndarray:
-        index = np.floor(xyz / self.voxel).astype(np.int64) + _OFFSET
+        index = np.floor(xyz * (1.0 / self.voxel)).astype(np.int64) + _OFFSET
         return (index[:, 0] << 42) | (index[:, 1] << 21) | index[:, 2]
 
     def add(self, points: np.ndarray, pose: np.ndarray) -> None:
         """Insert (N, 4) sensor-frame points (x, y, z, intensity) at ``pose``."""
-        world = points[:, :3].astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]
+        # float32 keeps 0.1 mm at 1 km from the start, far below any voxel
+        world = points[:, :3] @ pose[:3, :3].T.astype(np.float32) + pose[:3, 3].astype(np.float32)
         keys, first = np.unique(self._keys_of(world), return_index=True)  # one per voxel within the scan
-        self._pending.append((keys, np.column_stack([world[first], points[first, 3]]).astype(np.float32)))
+        self._pending.append((keys, np.column_stack([world[first], points[first, 3]])))
         if len(self._pending) >= self.merge_every:
             self._merge()
 

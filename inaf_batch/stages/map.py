@@ -33,7 +33,8 @@ def compute(ctx: StageContext) -> None:
     scans = ctx.inputs["ingest"]
     voxels = VoxelMap(ctx.config.voxel)
     for index, (_, _, points, _) in enumerate(ctx.progress(prefetch(iter_points(scans, with_intensity=True), depth=2), scans.rows, "map")):
-        near = np.linalg.norm(points[:, :3], axis=1) <= ctx.config.max_range
+        xyz = points[:, :3]
+        near = np.einsum("ij,ij->i", xyz, xyz) <= ctx.config.max_range**2
         voxels.add(points[near], poses[index])
     cloud = voxels.points()
     ctx.output.write_table(pa.table({name: pa.array(cloud[:, i], type=pa.float32()) for i, name in enumerate(("x", "y", "z", "intensity"))},

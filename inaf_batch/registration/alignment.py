@@ -53,6 +53,7 @@ __all__ = [
     "alignment_errors_torch",
     "estimate_normals",
     "find_correspondences",
+    "subsample_indices",
 ]
 
 ERROR_NAMES = ("point_to_point", "point_to_plane", "plane_to_plane")  # order of the error vector e
@@ -120,7 +121,7 @@ def estimate_normals(points: np.ndarray, k: int) -> np.ndarray:
     return _pca_normals(cKDTree(xyz), xyz, xyz, k)
 
 
-def _subsample(n: int, count: int, seed: int) -> np.ndarray:
+def subsample_indices(n: int, count: int, seed: int) -> np.ndarray:
     """Sorted indices of ``count`` of ``n`` points: seeded, so the same scan gives the same pairs."""
     if count >= n:
         return np.arange(n)
@@ -137,7 +138,7 @@ def find_correspondences(
     src, tgt = _xyz(source), _xyz(target)
     guess = np.asarray(guess, dtype=np.float64)
     R, t = guess[:3, :3], guess[:3, 3]
-    sub = src[_subsample(src.shape[0], config.points, config.seed)]
+    sub = src[subsample_indices(src.shape[0], config.points, config.seed)]
     target_tree = cKDTree(tgt)
     dist, idx = target_tree.query(sub @ R.T + t, k=1, distance_upper_bound=config.max_distance, workers=1)
     keep = np.isfinite(dist)

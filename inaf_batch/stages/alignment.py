@@ -13,7 +13,7 @@ import pyarrow as pa
 from inaf_batch.dag import Stage, StageContext, register
 from inaf_batch.prefetch import prefetch
 from inaf_batch.schemas import load_schema
-from inaf_batch.stages.tables import fixed_column, iter_points, poses_column
+from inaf_batch.stages.tables import fixed_column, iter_points, optional_list_column, poses_column
 
 # the errors when no correspondence set could be drawn: the gate's largest inputs
 NO_PAIRS_ERRORS = (1.0, 1.0, 4.0)
@@ -33,14 +33,9 @@ class AlignmentStageConfig:
             raise ValueError("pairs >= 1, cloud_points >= 100, max_distance > 0 and min_pairs >= 1 are needed")
 
 
-def _subsample(points: np.ndarray, count: int, seed: int) -> np.ndarray:
-    if len(points) <= count:
-        return points
-    return points[np.sort(np.random.default_rng(seed).choice(len(points), size=count, replace=False))]
-
-
 def compute(ctx: StageContext) -> None:
-    from inaf_batch.registration.alignment import AlignmentConfig, TooFewCorrespondences, alignment_errors, find_correspondences
+    from inaf_batch.registration.alignment import (AlignmentConfig, TooFewCorrespondences, alignment_errors, find_correspondences,
+                                                   subsample_indices)
 
     config: AlignmentStageConfig = ctx.config
     relatives = poses_column(ctx.inputs["icp_qe"].read_table(columns=["relative"]), "relative")
@@ -50,7 +45,7 @@ def compute(ctx: StageContext) -> None:
     frames, stamps, errors, overlaps, pairs = [], [], [], [], []
     previous = None
     for index, (frame, stamp, points, _) in enumerate(ctx.progress(prefetch(iter_points(scans), depth=2), scans.rows, "alignment")):
-        cloud = _subsample(points[:, :3], config.cloud_points, config.seed)
+        cloud = points[subsample_indices(len(points), config.cloud_points, config.seed), :3]
         e, overlap, kept = NO_PAIRS_ERRORS, 0.0, None
         if previous is not None:
             try:
@@ -69,17 +64,13 @@ def compute(ctx: StageContext) -> None:
 
 
 def _table(frames: list[int], stamps: list[float], errors: np.ndarray, overlaps: list[float], pairs: list[np.ndarray | None]) -> pa.Table:
-    offsets = np.zeros(len(pairs) + 1, dtype=np.int32)
-    np.cumsum([0 if p is None else len(p) for p in pairs], out=offsets[1:])
-    present = [p for p in pairs if p is not None]
-    values = pa.array(np.concatenate(present) if present else np.zeros(0, np.float32), type=pa.float32())
     return pa.table(
         {
             "frame": pa.array(frames, type=pa.int32()),
             "stamp": pa.array(stamps, type=pa.float64()),
             "errors": fixed_column(errors, 3),
             "overlap": pa.array(overlaps, type=pa.float64()),
-            "pairs": pa.ListArray.from_arrays(pa.array(offsets), values, mask=pa.array([p is None for p in pairs])),
+            "pairs": optional_list_column(pairs, pa.float32()),
         },
         schema=load_schema("alignment").arrow,
     )

@@ -15,6 +15,7 @@ from inaf_batch.cache import CacheEntry
 from inaf_batch.dag import Stage, StageContext, register
 from inaf_batch.errors import ConfigError
 from inaf_batch.schemas import load_schema
+from inaf_batch.stages.tables import optional_list_column
 
 
 @dataclass(frozen=True)
@@ -104,23 +105,17 @@ def compute(ctx: StageContext) -> None:
                 flush()
         previous = image
     flush()
-    dim = model.config.dl_dim
-    valid = [t for t in thetas if t is not None]
-    offsets = np.zeros(len(thetas) + 1, dtype=np.int32)
-    np.cumsum([0 if t is None else dim for t in thetas], out=offsets[1:])
-    mask = pa.array([t is None for t in thetas])
-    values = pa.array(np.concatenate(valid) if valid else np.zeros(0, np.float32), type=pa.float32())
     ctx.output.write_table(
         pa.table(
             {
                 "frame": pa.array(frames, type=pa.int32()),
                 "stamp": pa.array(stamps, type=pa.float64()),
-                "theta": pa.ListArray.from_arrays(pa.array(offsets), values, mask=mask),
+                "theta": optional_list_column(thetas, pa.float32()),
             },
             schema=load_schema("dl_features").arrow,
         )
     )
-    ctx.output.meta.update({"encoder_digest": model.encoder_digest, "weights_sha256": model.sha256, "dim": dim})
+    ctx.output.meta.update({"encoder_digest": model.encoder_digest, "weights_sha256": model.sha256, "dim": model.config.dl_dim})
 
 
 STAGE = register(

@@ -15,7 +15,7 @@ from inaf_batch.dag import Stage, StageContext, register
 from inaf_batch.errors import ConfigError
 from inaf_batch.schemas import load_schema
 from inaf_batch.stages.dl_pe import load_model
-from inaf_batch.stages.tables import fixed_column, fixed_values, poses_column
+from inaf_batch.stages.tables import fixed_column, fixed_values, optional_list_column, poses_column
 
 
 @dataclass(frozen=True)
@@ -129,14 +129,11 @@ def compute(ctx: StageContext) -> None:
                             "base": config.base, "branches": list(config.branches)})
 
 
-def _optional_rows(rows: np.ndarray | None, n: int) -> pa.ListArray:
-    """Per-scan float32 lists with a null first row (scan 0 has no pair)."""
+def _after_first_scan(rows: np.ndarray | None, n: int) -> pa.ListArray:
+    """Per-scan float32 lists of the pairs' values, null for scan 0 (no pair) or when absent."""
     if rows is None:
         return pa.nulls(n, type=pa.list_(pa.float32()))
-    width = rows.shape[1]
-    offsets = np.concatenate([[0], np.arange(n) * width]).astype(np.int32)  # row 0 empty (and null)
-    return pa.ListArray.from_arrays(pa.array(offsets), pa.array(rows.reshape(-1), type=pa.float32()),
-                                    mask=pa.array(np.arange(n) == 0))
+    return optional_list_column([None, *rows], pa.float32())
 
 
 def _table(frames: np.ndarray, stamps: np.ndarray, prediction, relative: np.ndarray, correction: np.ndarray) -> pa.Table:  # noqa: ANN001
@@ -145,8 +142,8 @@ def _table(frames: np.ndarray, stamps: np.ndarray, prediction, relative: np.ndar
         {
             "frame": pa.array(frames, type=pa.int32()),
             "stamp": pa.array(stamps, type=pa.float64()),
-            "z": _optional_rows(prediction.z, n),
-            "weights": _optional_rows(prediction.weights, n) if prediction.weights is not None else pa.nulls(n, type=pa.list_(pa.float32())),
+            "z": _after_first_scan(prediction.z, n),
+            "weights": _after_first_scan(prediction.weights, n),
             "correction": fixed_column(correction, 6),
             "relative": fixed_column(relative, 16),
         },

@@ -18,6 +18,15 @@ def list_column(arrays: Sequence[np.ndarray], value_type: pa.DataType) -> pa.Lis
     return pa.ListArray.from_arrays(pa.array(offsets), pa.array(values, type=value_type))
 
 
+def optional_list_column(rows: Sequence[np.ndarray | None], value_type: pa.DataType) -> pa.ListArray:
+    """Variable-length lists with nulls where a row is None (a scan with no pair, no feedback)."""
+    offsets = np.zeros(len(rows) + 1, dtype=np.int32)
+    np.cumsum([0 if r is None else len(r) for r in rows], out=offsets[1:])
+    present = [np.asarray(r).reshape(-1) for r in rows if r is not None]
+    values = pa.array(np.concatenate(present) if present else np.zeros(0), type=value_type)
+    return pa.ListArray.from_arrays(pa.array(offsets), values, mask=pa.array([r is None for r in rows], type=pa.bool_()))
+
+
 def fixed_column(rows: np.ndarray, width: int, nulls: np.ndarray | None = None) -> pa.FixedSizeListArray:
     """(N, ...) float64 rows flattened to fixed-size lists of `width` (e.g. 4x4 poses as 16)."""
     flat = np.ascontiguousarray(rows, dtype=np.float64).reshape(-1)

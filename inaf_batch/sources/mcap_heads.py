@@ -127,15 +127,31 @@ def parse_cloud_head(data: bytes, encoding: str) -> CloudHead:
     return CloudHead(sec * 1_000_000_000 + nsec, frame_id, height, width, tuple(fields), is_bigendian, point_step, row_step, data_length)
 
 
+@dataclass(frozen=True)
+class ChunkHead:
+    uncompressed_size: int
+    crc: int
+    compression: str
+    compressed_size: int
+    data_start: int  # file offset of the compressed records
+
+
+def read_chunk_head(stream: IO[bytes], chunk_start: int) -> ChunkHead:
+    """The fields of a Chunk record before its data; leaves ``stream`` at the data."""
+    stream.seek(chunk_start + 1 + 8 + 8 + 8)  # opcode, length, message start and end time
+    uncompressed_size, crc, name_length = struct.unpack("<QII", stream.read(16))
+    compression = stream.read(name_length).decode()
+    (compressed_size,) = struct.unpack("<Q", stream.read(8))
+    return ChunkHead(uncompressed_size, crc, compression, compressed_size, stream.tell())
+
+
 class _ChunkPrefix:
     """The first bytes of one chunk's records, decompressed only as far as asked."""
 
     def __init__(self, stream: IO[bytes], chunk_start: int) -> None:
-        stream.seek(chunk_start + 1 + 8 + 8 + 8)  # opcode, length, message start and end time
-        self.uncompressed_size, _crc, name_length = struct.unpack("<QII", stream.read(16))
-        self.compression = stream.read(name_length).decode()
-        (self.compressed_size,) = struct.unpack("<Q", stream.read(8))
-        self.stream, self.start, self.read_compressed = stream, stream.tell(), 0
+        head = read_chunk_head(stream, chunk_start)
+        self.uncompressed_size, self.compression, self.compressed_size = head.uncompressed_size, head.compression, head.compressed_size
+        self.stream, self.start, self.read_compressed = stream, head.data_start, 0
         self.buffer = bytearray()
         if self.compression == "zstd":
             import zstandard
@@ -225,10 +241,8 @@ def read_chunk(stream: IO[bytes], chunk_index: Any) -> bytes:
     """One chunk's records, decompressed and checked against the chunk's CRC."""
     import zlib
 
-    stream.seek(chunk_index.chunk_start_offset + 1 + 8 + 8 + 8)
-    uncompressed_size, crc, name_length = struct.unpack("<QII", stream.read(16))
-    compression = stream.read(name_length).decode()
-    (size,) = struct.unpack("<Q", stream.read(8))
+    head = read_chunk_head(stream, chunk_index.chunk_start_offset)
+    uncompressed_size, crc, compression, size = head.uncompressed_size, head.crc, head.compression, head.compressed_size
     data = stream.read(size)
     if len(data) != size:
         raise ChunkError(f"chunk at byte {chunk_index.chunk_start_offset} is cut short")

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 import inaf_batch
+from inaf_batch.ablation import weights_overrides
 from inaf_batch.train.odometry import parse_sequences
 
 REAL = Path(__file__).resolve().parent.parent / "tests/data/kitti_real_00_f01-10"
@@ -26,17 +27,10 @@ PIPELINES = ("icp", "icp_qe", "dl_pe", "direct", "attention", "inaf")
 PAPER = {"icp_qe": (6.31, 6.83), "dl_pe": (5.85, 3.86), "direct": (2.81, 1.82)}  # test set, direct with loop closure
 
 
-def overrides(pipeline: str, weights: Path | None) -> dict[str, str]:
-    if pipeline == "icp" or weights is None:
-        return {}
-    path = str(weights / f"{pipeline}.pt")
-    return {"fusion.weights": path} | ({"dl_pe.weights": path} if pipeline != "icp_qe" else {})
-
-
 def run(pipeline: str, root: Path, sequence: str, weights: Path | None, cache: Path, out: Path) -> dict:
     started = time.perf_counter()
     result = inaf_batch.run(root, sequence=sequence, pipeline=pipeline, out=out / f"{pipeline}-{sequence}", cache_dir=cache,
-                            overrides=overrides(pipeline, weights))
+                            overrides=weights_overrides(pipeline, weights))
     metrics = dict(result.metrics or {})
     metrics["wall_s"] = time.perf_counter() - started
     return metrics

@@ -37,14 +37,17 @@ VARIANTS = (
 )
 
 
+def weights_overrides(pipeline: str, weights: Path | None) -> dict[str, str]:
+    """``--set`` values that point a learned pipeline at ``weights/PIPELINE.pt`` (none for
+    ``icp``, or without a folder: the shipped checkpoints)."""
+    if weights is None or pipeline == "icp":
+        return {}
+    path = str(weights / f"{pipeline}.pt")
+    return {"fusion.weights": path} | ({"dl_pe.weights": path} if pipeline != "icp_qe" else {})
+
+
 def _overrides(variant: Variant, weights: Path | None) -> dict[str, Any]:
-    out = dict(variant.overrides)
-    if weights is not None and variant.pipeline != "icp":
-        path = str(weights / f"{variant.pipeline}.pt")
-        out["fusion.weights"] = path
-        if variant.pipeline != "icp_qe":
-            out["dl_pe.weights"] = path
-    return out
+    return dict(variant.overrides) | weights_overrides(variant.pipeline, weights)
 
 
 def ablate(data: Path, sequences: list[str], out: Path, *, weights: Path | None = None, cache_dir: Path | None = None,

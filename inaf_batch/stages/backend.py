@@ -48,12 +48,12 @@ def compute(ctx: StageContext) -> None:
     ctx.output.write_table(pa.table({"frame": trajectory.column("frame"), "stamp": trajectory.column("stamp"),
                                      "pose": fixed_column(optimised, 16), "relative": fixed_column(motions, 16)},
                                     schema=load_schema("trajectory").arrow))
-    residuals = [float(r) for r in graph.loop_residuals]
+    kept = [[e.query, e.match] for e, r in zip(edges, graph.loop_residuals) if r < 3.0]  # kept by the kernel: within 3 sigma
     ctx.output.meta.update({
-        "loops_accepted": int(sum(r < 3.0 for r in residuals)),  # kept by the kernel: within 3 sigma after optimising
+        "loops_accepted": len(kept),
         "loops_in_graph": len(edges),
-        "loops_rejected": int(loops.num_rows - sum(r < 3.0 for r in residuals)),
-        "loop_edges": [[e.query, e.match] for e, r in zip(edges, residuals) if r < 3.0],
+        "loops_rejected": int(loops.num_rows - len(kept)),
+        "loop_edges": kept,
         "final_error": graph.final_error, "initial_error": graph.initial_error,
     })
 

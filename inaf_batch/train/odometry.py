@@ -294,14 +294,14 @@ class TrainedPipeline:
 
 def prepare(recipe: str, data: Path, sequences: Iterable[str], cache_dir: Path | None, frames: str | None,
             window: int, encoder_from: LearnedOdometry | None,
-            progress: dag.ProgressFn = dag.no_progress) -> tuple[list[Drive], WindowDataset, list[np.ndarray] | None]:
+            progress: dag.ProgressFn = dag.no_progress) -> tuple[list[Drive], WindowDataset]:
     with_images = recipe == "dl_pe" or recipe in FUSED
     drives = [load_drive(data, s, cache_dir, with_images, frames, progress, with_errors=recipe == "inaf") for s in sequences]
     dl = None
     if recipe in FUSED:
         assert encoder_from is not None
         dl = encoder_features(encoder_from, drives)
-    return drives, WindowDataset(drives, window, dl, with_images=recipe == "dl_pe"), dl
+    return drives, WindowDataset(drives, window, dl, with_images=recipe == "dl_pe")
 
 
 def train_pipeline(recipe: str, data: Path, sequences: Sequence[str], out: Path, *, cache_dir: Path | None = None,
@@ -312,7 +312,7 @@ def train_pipeline(recipe: str, data: Path, sequences: Sequence[str], out: Path,
     stages load); resumable after an interruption."""
     out.mkdir(parents=True, exist_ok=True)
     encoder_from = load_learned(encoder) if encoder is not None else None
-    drives, dataset, _ = prepare(recipe, data, sequences, cache_dir, frames, recipe_config.window, encoder_from, stage_progress)
+    drives, dataset = prepare(recipe, data, sequences, cache_dir, frames, recipe_config.window, encoder_from, stage_progress)
     if len(dataset) < 2:
         raise InputError(data, f"too few frames for training: {len(dataset)} windows of {recipe_config.window} pairs")
     model = build_model(recipe, drives, params, encoder_from)
@@ -371,7 +371,7 @@ def tune_pipeline(recipe: str, data: Path, sequences: str, out: Path, *, cache_d
     from inaf_batch.train.tune import SearchSpace, tune
 
     encoder_from = load_learned(encoder) if encoder is not None else None
-    drives, dataset, _ = prepare(recipe, data, parse_sequences(sequences), cache_dir, frames, recipe_config.window, encoder_from, stage_progress)
+    drives, dataset = prepare(recipe, data, parse_sequences(sequences), cache_dir, frames, recipe_config.window, encoder_from, stage_progress)
 
     def build(params: dict[str, Any]) -> tuple[torch.nn.Module, Callable]:
         model = build_model(recipe, drives, params, encoder_from)

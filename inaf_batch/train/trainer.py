@@ -366,24 +366,14 @@ def train(
 
     train_idx, val_idx = _load_or_make_split(out_dir, n, config, reuse=resume)
 
-    loader_gen = torch.Generator()
-    loader_gen.manual_seed(config.seed)
-    train_loader = DataLoader(
-        Subset(dataset, train_idx.tolist()),
-        batch_size=config.batch_size,
-        shuffle=True,
-        generator=loader_gen,
-        num_workers=0,
-    )
-    val_gen = torch.Generator()
-    val_gen.manual_seed(config.seed)
-    val_loader = DataLoader(
-        Subset(dataset, val_idx.tolist()),
-        batch_size=config.batch_size,
-        shuffle=False,
-        generator=val_gen,
-        num_workers=0,
-    )
+    def loader(indices: np.ndarray, shuffle: bool) -> tuple[DataLoader, torch.Generator]:
+        generator = torch.Generator()
+        generator.manual_seed(config.seed)
+        return DataLoader(Subset(dataset, indices.tolist()), batch_size=config.batch_size, shuffle=shuffle,
+                          generator=generator, num_workers=0), generator
+
+    train_loader, loader_gen = loader(train_idx, shuffle=True)
+    val_loader, _ = loader(val_idx, shuffle=False)
 
     optimizer, scheduler = make_optimizer(model, config)
 

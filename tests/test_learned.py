@@ -58,12 +58,11 @@ def test_sequences_are_parsed():
 def test_training_lowers_the_validation_loss(trained):
     for run in trained:
         history = run.result.history
-        assert run.result.best_val_loss < history[0]["val_loss"] or run.result.best_epoch == 1
-        assert min(h["val_loss"] for h in history) < history[0]["val_loss"] * 1.0001
+        assert run.result.best_val_loss == min(h["val_loss"] for h in history)  # the kept checkpoint is the best epoch's
         assert run.checkpoint.is_file() and (run.checkpoint.parent / "loss_curve.png").is_file()
     dl, _ = trained
-    # the image-only model learns the motion from scratch: far better than its mean-motion start
-    assert dl.result.best_val_loss < dl.result.history[0]["train_loss"]
+    # the image-only model learns the motion from its mean-motion start
+    assert dl.result.best_epoch > 1 and dl.result.best_val_loss < dl.result.history[0]["val_loss"]
 
 
 def test_targets_are_lidar_frame_motions(drive_root, cache):

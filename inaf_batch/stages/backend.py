@@ -18,13 +18,32 @@ from inaf_batch.stages.tables import fixed_column, poses_column
 @dataclass(frozen=True)
 class BackendConfig:
     loop_threshold: float = 0.2  # Scan Context distance below which a verified candidate becomes a loop factor
-    rotation_sigma: float = 1e-3  # rad, per odometry edge
-    translation_sigma: float = 1e-2  # m, per odometry edge
+    # Per odometry edge. The ratio matters most: ICP's rotations are far better than its translations
+    # (on simulated KITTI 06, under 5e-4 rad against 2 cm a pair), and with a looser rotation the
+    # optimiser explains a translation drift by bending the whole path around the loop.
+    rotation_sigma: float = 1e-4  # rad
+    translation_sigma: float = 3e-2  # m
+    odometry_noise: str = "fixed"  # fixed: the sigmas above | quality: scaled per edge by the ICP's information
     loop_rotation_sigma: float = 5e-3
     loop_translation_sigma: float = 5e-2
     robust: str = "cauchy"  # on loop factors: cauchy | huber | none
     robust_scale: float = 1.0
     optimizer: str = "lm"  # lm | isam2
+
+    def __post_init__(self) -> None:
+        if self.odometry_noise not in ("fixed", "quality"):
+            raise ValueError(f"odometry_noise must be fixed or quality, got {self.odometry_noise!r}")
+
+
+def quality_sigmas(registration: pa.Table, rotation: float, translation: float, clip: float = 3.0) -> np.ndarray:
+    """(N-1, 6) sigmas, rotation first: the fixed ones scaled per edge by sqrt(median(I) / I), where
+    I = smallest eigenvalue of the ICP normal matrix / inlier RMSE^2 is the edge's information in its
+    weakest direction; clipped to [1/clip, clip] times the fixed sigmas."""
+    eigenvalues = np.stack(registration.column("eigenvalues").to_numpy(zero_copy_only=False))[1:, 0]
+    rmse = registration.column("inlier_rmse").to_numpy()[1:]
+    information = np.maximum(eigenvalues, 1e-9) / np.maximum(rmse, 1e-3) ** 2
+    scale = np.clip(np.sqrt(np.median(information) / information), 1.0 / clip, clip)
+    return scale[:, None] * np.array([rotation] * 3 + [translation] * 3)
 
 
 def compute(ctx: StageContext) -> None:
@@ -41,7 +60,12 @@ def compute(ctx: StageContext) -> None:
     edges = [LoopEdge(int(queries[i]), int(matches[i]), relative[i]) for i in chosen]
     config = PoseGraphConfig(odometry_sigma=(c.rotation_sigma, c.translation_sigma), loop_sigma=(c.loop_rotation_sigma, c.loop_translation_sigma),
                              robust=c.robust, robust_scale=c.robust_scale, optimizer=c.optimizer)
-    graph = optimize(poses, edges, config)
+    sigmas = None
+    if c.odometry_noise == "quality":
+        if "icp_qe" not in ctx.inputs:
+            raise ValueError("odometry_noise = quality needs the icp_qe stage in the pipeline")
+        sigmas = quality_sigmas(ctx.inputs["icp_qe"].read_table(columns=["eigenvalues", "inlier_rmse"]), c.rotation_sigma, c.translation_sigma)
+    graph = optimize(poses, edges, config, odometry_sigmas=sigmas)
     optimised = graph.poses
     motions = np.tile(np.eye(4), (len(optimised), 1, 1))
     motions[1:] = se3.inverse(optimised[:-1]) @ optimised[1:]
@@ -61,8 +85,9 @@ def compute(ctx: StageContext) -> None:
 STAGE = register(
     Stage(
         name="backend",
-        version=1,
+        version=2,
         inputs=("odometry", "loops"),
+        optional_inputs=("icp_qe",),
         config_type=BackendConfig,
         schema="trajectory",
         compute=compute,

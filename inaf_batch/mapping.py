@@ -28,8 +28,7 @@ class VoxelMap:
         """Insert (N, 4) sensor-frame points (x, y, z, intensity) at ``pose``."""
         # float32 keeps 0.1 mm at 1 km from the start, far below any voxel
         world = points[:, :3] @ pose[:3, :3].T.astype(np.float32) + pose[:3, 3].astype(np.float32)
-        keys, first = np.unique(self._keys_of(world), return_index=True)  # one per voxel within the scan
-        self._pending.append((keys, np.column_stack([world[first], points[first, 3]])))
+        self._pending.append((self._keys_of(world), np.column_stack([world, points[:, 3]])))
         if len(self._pending) >= self.merge_every:
             self._merge()
 
@@ -40,8 +39,13 @@ class VoxelMap:
         rows = np.concatenate([p for _, p in self._pending])
         self._pending = []
         keys, first = np.unique(keys, return_index=True)  # the earliest scan's point per voxel
-        fresh = ~np.isin(keys, self._keys, assume_unique=True)
-        self._keys = np.union1d(self._keys, keys[fresh])
+        # voxels the map already holds keep their point; binary search, not np.isin / union1d,
+        # which hash or re-sort the whole map at every merge
+        at = np.searchsorted(self._keys, keys)
+        known = at < len(self._keys)
+        known[known] = self._keys[at[known]] == keys[known]
+        fresh = ~known
+        self._keys = np.insert(self._keys, at[fresh], keys[fresh])  # still sorted
         self._chunks.append(rows[np.sort(first[fresh])])
 
     def points(self) -> np.ndarray:

@@ -100,3 +100,31 @@ def test_voxel_map_keeps_the_first_point_of_each_voxel_across_merges():
     keys = np.floor(a[:, :3]).astype(int)
     assert len(np.unique(keys, axis=0)) == len(a)  # one point per voxel
     assert a[:, 3].min() == 0.0  # the first scan's points kept where later scans revisit
+
+
+def test_voxel_map_matches_a_brute_force_first_point_per_voxel():
+    from inaf_batch.mapping import VoxelMap
+
+    rng = np.random.default_rng(1)
+    voxels = VoxelMap(0.5, merge_every=4)
+    seen: dict[tuple[int, int, int], np.ndarray] = {}
+    for k in range(10):
+        scan = np.column_stack([rng.uniform(-3, 3, (300, 3)), rng.uniform(0, 1, 300)]).astype(np.float32)
+        pose = np.eye(4)
+        pose[:3, 3] = rng.uniform(-1, 1, 3)
+        voxels.add(scan, pose)
+        world = scan[:, :3] @ pose[:3, :3].T.astype(np.float32) + pose[:3, 3].astype(np.float32)
+        for point, intensity in zip(world, scan[:, 3]):
+            seen.setdefault(tuple(np.floor(point / 0.5).astype(int)), np.append(point, intensity))
+    built = voxels.points()
+    assert len(built) == len(seen)
+    for row in built:
+        np.testing.assert_array_equal(row, seen[tuple(np.floor(row[:3] / 0.5).astype(int))])
+
+
+def test_map_scans_thinning_cuts_range_and_keeps_the_first_point_per_voxel():
+    from inaf_batch.stages.map_scans import MapScansConfig, thin
+
+    points = np.array([[0.1, 0.1, 0.1, 1.0], [0.2, 0.2, 0.2, 2.0], [0.6, 0.1, 0.1, 3.0], [70.0, 0.0, 0.0, 4.0]], dtype=np.float32)
+    kept = thin(points, MapScansConfig(voxel=0.5, max_range=60.0))
+    np.testing.assert_array_equal(kept[:, 3], [1.0, 3.0])

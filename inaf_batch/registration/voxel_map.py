@@ -36,7 +36,7 @@ import os
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["VoxelHashMap", "voxel_down_sample", "smallest_eigenvectors"]
+__all__ = ["VoxelHashMap", "voxel_down_sample", "voxel_first_indices", "smallest_eigenvectors"]
 
 _COORD_BITS = 18
 _COORD_MASK = (1 << _COORD_BITS) - 1
@@ -52,20 +52,29 @@ def voxel_down_sample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """One point per ``voxel_size`` voxel: the first one in input order.
 
     Keeps measured points (no voxel means, which float off the surface at
-    edges and corners) and their input order, like KISS-ICP.  Vectorised as a
-    single ``np.sort`` of ``voxel key << index_bits | index`` (numpy's SIMD
-    sort), the voxel coordinates computed in the input's precision (float32
-    scans are not converted as a whole) and the key in float64 arithmetic
-    (exact below 2**53): ~2 ms for a 120k-point HDL-64 scan, against ~4 ms
-    for Open3D's voxel-mean ``voxel_down_sample``.  Deterministic.
+    edges and corners) and their input order, like KISS-ICP: ~2 ms for a
+    120k-point HDL-64 scan, against ~4 ms for Open3D's voxel-mean
+    ``voxel_down_sample``.  Deterministic.
     ``points``: finite (N,3) array.  Returns (M,3) float64.
+    """
+    pts = np.asarray(points)
+    return pts[voxel_first_indices(pts, voxel_size)].astype(np.float64)
+
+
+def voxel_first_indices(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Ascending indices of the first point in each ``voxel_size`` voxel of finite (N,3) ``points``.
+
+    Vectorised as a single ``np.sort`` of ``voxel key << index_bits | index``
+    (numpy's SIMD sort), the voxel coordinates computed in the input's
+    precision (float32 scans are not converted as a whole) and the key in
+    float64 arithmetic (exact below 2**53).
     """
     pts = np.asarray(points)
     if pts.dtype not in (np.float32, np.float64):
         pts = pts.astype(np.float64)
     n = len(pts)
     if n == 0:
-        return np.empty((0, 3), dtype=np.float64)
+        return np.empty(0, dtype=np.int64)
     inv = 1.0 / float(voxel_size)
     # cells lie in [-half, half), with a margin for float32 rounding of p * inv
     half = math.floor(float(np.abs(pts).max()) * inv) + 2
@@ -75,7 +84,7 @@ def voxel_down_sample(points: np.ndarray, voxel_size: float) -> np.ndarray:
         # absurdly spread input for this voxel size: lexicographic unique
         cells = np.floor(pts.astype(np.float64) * inv).astype(np.int64)
         _, keep = np.unique(cells, axis=0, return_index=True)
-        return pts[np.sort(keep)].astype(np.float64)
+        return np.sort(keep)
     cells = np.floor(pts * pts.dtype.type(inv))
     cells += pts.dtype.type(half)
     key = cells[:, 0].astype(np.float64)
@@ -88,8 +97,7 @@ def voxel_down_sample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     first = np.empty(n, dtype=bool)
     first[0] = True
     np.not_equal(vox[1:], vox[:-1], out=first[1:])
-    keep = np.sort(packed[first] & ((1 << idx_bits) - 1))
-    return pts[keep].astype(np.float64)
+    return np.sort(packed[first] & ((1 << idx_bits) - 1))
 
 
 def smallest_eigenvectors(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

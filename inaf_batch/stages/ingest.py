@@ -29,7 +29,8 @@ def _points_column(offsets: np.ndarray, values: np.ndarray) -> pa.ListArray:
     return pa.ListArray.from_arrays(pa.array(offsets), pa.array(values, type=pa.float32()))
 
 
-def _batch(scans: list[Scan], gt: list[np.ndarray | None]) -> pa.Table:
+def scans_batch(scans: list[Scan], gt: list[np.ndarray | None]) -> pa.Table:
+    """Rows of the `scans` table, one per scan."""
     columns = np.concatenate([s.points for s in scans]).T.copy()  # one transposing copy: x, y, z, i contiguous
     offsets = np.zeros(len(scans) + 1, dtype=np.int32)
     np.cumsum([len(s.points) for s in scans], out=offsets[1:])
@@ -83,10 +84,10 @@ def compute(ctx: StageContext) -> None:
         pending.append(scan)
         pending_gt.append(None if gt_poses is None else gt_poses[index])
         if len(pending) == ctx.config.row_group_scans:
-            writer.write(_batch(pending, pending_gt))
+            writer.write(scans_batch(pending, pending_gt))
             pending, pending_gt = [], []
     if pending:
-        writer.write(_batch(pending, pending_gt))
+        writer.write(scans_batch(pending, pending_gt))
     ctx.output.meta.update(
         {
             "source": source.name,

@@ -1,5 +1,6 @@
-"""map: the scans placed by the final trajectory (the backend's optimised one when the pipeline
-has it), one point per ``voxel``, streamed scan by scan. Exported as map.ply and map.pcd."""
+"""map: the thinned scans (map_scans) placed by the final trajectory (the backend's optimised one
+when the pipeline has it), one point per ``voxel``, streamed scan by scan. Exported as map.ply
+and map.pcd."""
 
 from __future__ import annotations
 
@@ -15,27 +16,22 @@ from inaf_batch.stages.tables import iter_points, poses_column
 
 @dataclass(frozen=True)
 class MapConfig:
-    voxel: float = 0.5  # m
-    max_range: float = 60.0  # m: far returns are sparse and noisy
+    voxel: float = 0.5  # m (the range cut and the sensor-frame thinning are map_scans' settings)
 
     def __post_init__(self) -> None:
-        if self.voxel <= 0 or self.max_range <= 0:
-            raise ValueError("voxel and max_range must be positive")
+        if self.voxel <= 0:
+            raise ValueError("voxel must be positive")
 
 
 def compute(ctx: StageContext) -> None:
-    import numpy as np
-
     from inaf_batch.mapping import VoxelMap
 
     trajectory = ctx.inputs.get("backend", ctx.inputs["odometry"])
     poses = poses_column(trajectory.read_table(columns=["pose"]), "pose")
-    scans = ctx.inputs["ingest"]
+    scans = ctx.inputs["map_scans"]
     voxels = VoxelMap(ctx.config.voxel)
     for index, (_, _, points, _) in enumerate(ctx.progress(prefetch(iter_points(scans, with_intensity=True), depth=2), scans.rows, "map")):
-        xyz = points[:, :3]
-        near = np.einsum("ij,ij->i", xyz, xyz) <= ctx.config.max_range**2
-        voxels.add(points[near], poses[index])
+        voxels.add(points, poses[index])
     cloud = voxels.points()
     ctx.output.write_table(pa.table({name: pa.array(cloud[:, i], type=pa.float32()) for i, name in enumerate(("x", "y", "z", "intensity"))},
                                     schema=load_schema("map").arrow))
@@ -45,8 +41,8 @@ def compute(ctx: StageContext) -> None:
 STAGE = register(
     Stage(
         name="map",
-        version=1,
-        inputs=("ingest", "odometry"),
+        version=2,
+        inputs=("map_scans", "odometry"),
         optional_inputs=("backend",),
         config_type=MapConfig,
         schema="map",

@@ -1,0 +1,65 @@
+"""map_scans: every scan cut to ``max_range`` and thinned to one point per ``voxel`` in its own
+sensor frame. It does not depend on any pose, so a backend re-run places these few points again
+instead of decoding and thinning every full scan."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from inaf_batch.dag import Stage, StageContext, register
+from inaf_batch.prefetch import prefetch
+from inaf_batch.sources.base import Scan
+from inaf_batch.stages.ingest import scans_batch
+from inaf_batch.stages.tables import iter_points
+
+
+@dataclass(frozen=True)
+class MapScansConfig:
+    voxel: float = 0.35  # m: finer than the map's 0.5, so 99 % of its voxels keep a point (0.5: 96 %)
+    max_range: float = 60.0  # m: far returns are sparse and noisy
+    row_group_scans: int = 32
+
+    def __post_init__(self) -> None:
+        if self.voxel <= 0 or self.max_range <= 0 or self.row_group_scans < 1:
+            raise ValueError("voxel and max_range must be positive, row_group_scans at least 1")
+
+
+def thin(points: np.ndarray, config: MapScansConfig) -> np.ndarray:
+    """(N, 4) x, y, z, intensity -> the first point of each voxel within ``max_range``."""
+    from inaf_batch.registration.voxel_map import voxel_first_indices
+
+    xyz = points[:, :3]
+    near = points[np.einsum("ij,ij->i", xyz, xyz) <= config.max_range**2]
+    return np.ascontiguousarray(near[voxel_first_indices(near[:, :3], config.voxel)])
+
+
+def compute(ctx: StageContext) -> None:
+    c: MapScansConfig = ctx.config
+    scans = ctx.inputs["ingest"]
+    writer = ctx.output.table(row_group_rows=c.row_group_scans)
+    pending: list[Scan] = []
+    kept = 0
+    for frame, stamp, points, _ in ctx.progress(prefetch(iter_points(scans, with_intensity=True), depth=2), scans.rows, "map_scans"):
+        pending.append(Scan(frame, stamp, thin(points, c), None))
+        kept += len(pending[-1].points)
+        if len(pending) == c.row_group_scans:
+            writer.write(scans_batch(pending, [None] * len(pending)))
+            pending = []
+    if pending:
+        writer.write(scans_batch(pending, [None] * len(pending)))
+    ctx.output.meta.update({"points": kept, "of": int(scans.meta.get("points", 0))})
+
+
+STAGE = register(
+    Stage(
+        name="map_scans",
+        version=1,
+        inputs=("ingest",),
+        config_type=MapScansConfig,
+        schema="scans",
+        compute=compute,
+        doc="scans thinned for the map, pose-free so a backend re-run reuses them",
+    )
+)

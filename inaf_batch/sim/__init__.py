@@ -11,10 +11,24 @@
 >>> scans = list(drive.scans())
 """
 
-from .drive import DriveConfig, SimulatedDrive, frame_rng
-from .scene import LABELS, LAYOUTS, SCENE_KINDS, Label, RayHits, Scene, SceneConfig
-from .sensor import HDL64_ELEVATIONS_DEG, Hdl64Config, SimScan, simulate_scan
-from .trajectory import KITTI_TR, PRESETS, Trajectory, kitti, parse, preset
+from importlib import import_module
+from typing import Any
+
+# Imported on first use, so that reading the writers (as every run's export does) does not load
+# Open3D's ray caster with the scene module.
+_HOME = {
+    **dict.fromkeys(("DriveConfig", "SimulatedDrive", "frame_rng"), "drive"),
+    **dict.fromkeys(("LABELS", "LAYOUTS", "SCENE_KINDS", "Label", "RayHits", "Scene", "SceneConfig"), "scene"),
+    **dict.fromkeys(("HDL64_ELEVATIONS_DEG", "Hdl64Config", "SimScan", "simulate_scan"), "sensor"),
+    **dict.fromkeys(("KITTI_TR", "PRESETS", "Trajectory", "kitti", "parse", "preset"), "trajectory"),
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _HOME:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(import_module(f".{_HOME[name]}", __name__), name)
+
 
 __all__ = [
     "DriveConfig",

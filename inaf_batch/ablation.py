@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from inaf_batch import api
+from inaf_batch.config import load_pipeline, with_loop_closure
 
 
 @dataclass(frozen=True)
@@ -24,16 +25,24 @@ class Variant:
     overrides: tuple[tuple[str, Any], ...] = ()
     paper: tuple[float, float] | None = None  # the paper's test-set (09, 10) t_err %, r_err deg/100 m
     paper_note: str = ""
+    loop_closure: bool = False  # Scan Context loops and the gtsam pose graph after the odometry
+
+
+def _both(label: str, pipeline: str, overrides: tuple[tuple[str, Any], ...] = (), *,
+          without: tuple[float, float] | None = None, with_lc: tuple[float, float] | None = None) -> tuple[Variant, Variant]:
+    """The method without and with loop closure, each beside the paper's figure for that setting."""
+    return (Variant(label, pipeline, overrides, without, "without loop closure" if without else ""),
+            Variant(f"{label} + LC", pipeline, overrides, with_lc, "with loop closure" if with_lc else "", loop_closure=True))
 
 
 VARIANTS = (
-    Variant("ICP", "icp", paper=(101.23, 31.32)),
-    Variant("ICP-QE", "icp_qe", paper=(6.31, 6.83), paper_note="with loop closure"),
-    Variant("DL-PE", "dl_pe", paper=(5.85, 3.86), paper_note="with loop closure"),
-    Variant("direct", "direct", paper=(2.81, 1.82), paper_note="with loop closure"),
-    Variant("attention", "attention", paper=(2.73, 1.41), paper_note="with loop closure"),
-    Variant("INAF, no adaptation", "inaf", (("fusion.adapt", False),)),
-    Variant("INAF", "inaf", (("fusion.adapt", True),), paper=(5.72, 2.01), paper_note="without loop closure; 2.26 / 0.92 with it"),
+    *_both("ICP", "icp", without=(101.23, 31.32)),
+    *_both("ICP-QE", "icp_qe", with_lc=(6.31, 6.83)),
+    *_both("DL-PE", "dl_pe", with_lc=(5.85, 3.86)),
+    *_both("direct", "direct", with_lc=(2.81, 1.82)),
+    *_both("attention", "attention", with_lc=(2.73, 1.41)),
+    *_both("INAF, no adaptation", "inaf", (("fusion.adapt", False),)),
+    *_both("INAF", "inaf", (("fusion.adapt", True),), without=(5.72, 2.01), with_lc=(2.26, 0.92)),
 )
 
 
@@ -59,14 +68,15 @@ def ablate(data: Path, sequences: list[str], out: Path, *, weights: Path | None 
         per: dict[str, Any] = {}
         for sequence in sequences:
             progress(f"{variant.label} on {sequence}")
-            result = api.run(data, sequence=sequence, pipeline=variant.pipeline, out=out / "runs" / f"{variant.pipeline}-{sequence}-{len(rows)}",
+            pipeline = with_loop_closure(load_pipeline(variant.pipeline), variant.loop_closure)
+            result = api.run(data, sequence=sequence, pipeline=pipeline, out=out / "runs" / f"{pipeline.name}-{sequence}-{len(rows)}",
                              cache_dir=cache_dir, overrides=_overrides(variant, weights), frames=frames)
             metrics = result.metrics or {}
             per[sequence] = {k: metrics.get(k) for k in ("t_err_pct", "r_err_deg_per_100m", "ate_rmse_m", "rpe_trans_m", "rpe_rot_deg", "fps")}
-        rows[variant.label] = {"pipeline": variant.pipeline, "overrides": dict(variant.overrides), "sequences": per,
+        rows[variant.label] = {"pipeline": variant.pipeline, "loop_closure": variant.loop_closure, "overrides": dict(variant.overrides), "sequences": per,
                                "mean": _mean(per), "paper": variant.paper, "paper_note": variant.paper_note}
     report = {"data": str(data), "sequences": sequences, "frames": frames, "rows": rows,
-              "loop_closure": "not yet: the backend stage does not exist, so every row here is without loop closure"}
+              "loop_closure": "rows marked + LC add the loops and backend stages (Scan Context, ICP verification, gtsam) after the odometry"}
     (out / "ablation.json").write_text(json.dumps(report, indent=2))
     (out / "ablation.md").write_text(markdown(report))
     return report

@@ -14,7 +14,7 @@ from typing import Any
 
 from inaf_batch import dag
 from inaf_batch.cache import CacheStore, default_cache_dir
-from inaf_batch.config import load_pipeline, parse_override
+from inaf_batch.config import Pipeline, load_pipeline, parse_override
 from inaf_batch.errors import InputError
 from inaf_batch.export import export_run
 from inaf_batch.sources.base import FrameSelection, Source
@@ -67,7 +67,7 @@ def plan_run(
     input_path: str | Path,
     *,
     sequence: str | None = None,
-    pipeline: str = DEFAULT_PIPELINE,
+    pipeline: str | Pipeline = DEFAULT_PIPELINE,
     cache_dir: str | Path | None = None,
     overrides: Iterable[str] | Mapping[str, Any] = (),
     frames: str | None = None,
@@ -76,7 +76,7 @@ def plan_run(
 ) -> tuple[list[dag.PlannedStage], Source, CacheStore, Any]:
     source = open_source(input_path, sequence, frames, topic, gt_topic)
     store = CacheStore(cache_dir if cache_dir is not None else default_cache_dir())
-    resolved = load_pipeline(pipeline)
+    resolved = pipeline if isinstance(pipeline, Pipeline) else load_pipeline(pipeline)
     return dag.plan(resolved, source, store, _overrides(overrides)), source, store, resolved
 
 
@@ -84,7 +84,7 @@ def run(
     input_path: str | Path,
     *,
     sequence: str | None = None,
-    pipeline: str = DEFAULT_PIPELINE,
+    pipeline: str | Pipeline = DEFAULT_PIPELINE,
     out: str | Path = "inaf-out",
     cache_dir: str | Path | None = None,
     overrides: Iterable[str] | Mapping[str, Any] = (),

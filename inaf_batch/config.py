@@ -8,13 +8,13 @@ resolved section hashes the same on every machine (it is part of the cache key).
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import tomllib
 import types
 import typing
-from dataclasses import dataclass, field
+import dataclasses
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +32,24 @@ class Pipeline:
     stages: tuple[str, ...]
     description: str = ""
     sections: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+
+BACKEND_STAGES = ("loops", "backend", "map_scans", "map")  # the paper's loop closure and what it feeds
+
+
+def with_loop_closure(pipeline: Pipeline, on: bool) -> Pipeline:
+    """The same pipeline with the backend's stages inserted before metrics (loops and backend
+    only: the map adds no figure) or removed, for side-by-side comparisons."""
+    stages = tuple(s for s in pipeline.stages if s not in BACKEND_STAGES)
+    had = stages != pipeline.stages
+    base = pipeline.name.removesuffix("_lc")
+    if on:
+        at = stages.index("metrics") if "metrics" in stages else len(stages)
+        stages = (*stages[:at], "loops", "backend", *stages[at:])
+        name = base + "_lc"
+    else:
+        name = base + "_nolc" if had and base == pipeline.name else base
+    return replace(pipeline, name=name, stages=stages)
 
 
 def available_pipelines() -> list[str]:

@@ -37,3 +37,15 @@ def test_shipped_pipeline_loads():
     assert pipeline.stages == ("ingest", "icp_qe", "odometry", "metrics")
     with pytest.raises(ConfigError, match="no such pipeline"):
         load_pipeline("nonexistent")
+
+
+def test_loop_closure_variant_adds_or_removes_the_backend_stages():
+    from inaf_batch.config import load_pipeline, with_loop_closure
+
+    icp = load_pipeline("icp")
+    closed = with_loop_closure(icp, True)
+    assert closed.stages == ("ingest", "icp_qe", "odometry", "loops", "backend", "metrics") and closed.name == "icp_lc"
+    assert with_loop_closure(closed, False).stages == icp.stages and with_loop_closure(closed, False).name == "icp"
+    full = load_pipeline("icp_lc")
+    assert with_loop_closure(full, False).stages == icp.stages
+    assert with_loop_closure(icp, False) == icp

@@ -311,11 +311,14 @@ def test_ablate_command_writes_the_table_and_weight_plots(drive_root, cache, tmp
     result = CliRunner().invoke(main, ["ablate", "--data", str(drive_root), "--test", "00", "--out", str(out), "--cache-dir", str(cache)])
     assert result.exit_code == 0, result.output
     report = json.loads((out / "ablation.json").read_text())
-    assert list(report["rows"]) == ["ICP", "ICP-QE", "DL-PE", "direct", "attention", "INAF, no adaptation", "INAF"]
+    methods = ["ICP", "ICP-QE", "DL-PE", "direct", "attention", "INAF, no adaptation", "INAF"]
+    assert list(report["rows"]) == [label for m in methods for label in (m, f"{m} + LC")]
+    assert [row["loop_closure"] for row in report["rows"].values()] == [False, True] * len(methods)
     table = (out / "ablation.md").read_text()
-    assert "101.23 / 31.32" in table and "| INAF | `inaf` |" in table
+    assert "101.23 / 31.32" in table and "| INAF | `inaf` |" in table and "| INAF + LC | `inaf` |" in table and "2.26 / 0.92" in table
     for row in report["rows"].values():
         assert row["sequences"]["00"]["ate_rmse_m"] is not None
     plots = sorted(p.parent.name for p in (out / "runs").glob("*/fusion_weights.png"))
-    assert any(name.startswith("inaf-") for name in plots) and any(name.startswith("attention-") for name in plots)
-    assert not any(name.startswith(("icp-", "direct-")) for name in plots)  # no weights to plot there
+    pipelines = {name.split("-")[0] for name in plots}
+    assert {"inaf_nolc", "inaf_lc", "attention", "attention_lc"} <= pipelines
+    assert not pipelines & {"icp", "icp_lc", "direct", "direct_lc"}  # no weights to plot there

@@ -30,6 +30,7 @@ from inaf_batch.errors import CacheError
 from inaf_batch.schemas import TableSchema, check, load_schema
 
 MANIFEST = "manifest.json"
+VERIFIED = ".verified.json"  # each file's size, mtime, ctime and inode when its checksum last matched
 TABLE = "table.parquet"
 _TMP_PREFIX = ".tmp-"
 
@@ -196,7 +197,9 @@ class EntryWriter:
             "inaf_batch": __version__,
         }
         manifest_path = self.tmp / MANIFEST
-        manifest_path.write_text(json.dumps(manifest, indent=1, sort_keys=True))
+        text = json.dumps(manifest, indent=1, sort_keys=True)
+        manifest_path.write_text(text)
+        manifest = json.loads(text)  # as `lookup` reads it back: a computed entry and a cached one give the same outputs
         for item in self.tmp.iterdir():
             with item.open("rb") as handle:
                 os.fsync(handle.fileno())
@@ -222,10 +225,16 @@ class CacheStore:
         path = self.entry_path(stage, key)
         if not path.is_dir():
             return None
-        problem = self._problem(path, full=self.verify_checksums)
+        # Hashing a multi-GB scans entry on every run would cost more than a backend re-run: a file
+        # whose stat is as it was when its checksum last matched is not hashed again (a write,
+        # truncation or replacement changes mtime or ctime); `cache verify` always hashes.
+        full = self.verify_checksums and not _unchanged_since_verified(path)
+        problem = self._problem(path, full=full)
         if problem:
             self._discard(path)
             return None
+        if full:
+            _remember_verified(path)
         manifest = json.loads((path / MANIFEST).read_text())
         with contextlib.suppress(OSError):
             os.utime(path)  # last use, for `cache gc --older-than`
@@ -330,16 +339,44 @@ class CacheStore:
         return removed
 
 
+def _signatures(path: Path) -> dict[str, list[int]]:
+    files = json.loads((path / MANIFEST).read_text())["files"]
+    stats = {name: (path / name).stat() for name in [MANIFEST, *files]}
+    return {name: [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino] for name, st in stats.items()}
+
+
+def _unchanged_since_verified(path: Path) -> bool:
+    try:
+        return json.loads((path / VERIFIED).read_text()) == _signatures(path)
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+
+
+def _remember_verified(path: Path) -> None:
+    """Best effort: a read-only cache is simply hashed again next time."""
+    tmp = path / f"{_TMP_PREFIX}{VERIFIED}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    try:
+        tmp.write_text(json.dumps(_signatures(path)))
+        os.replace(tmp, path / VERIFIED)
+    except (OSError, ValueError, KeyError, TypeError):
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+
+
 def _owner_alive(tmp: Path) -> bool:
     """Temporary folders carry their writer's pid; a folder whose writer is gone is a leftover."""
     try:
         pid = int(tmp.name.rsplit("-", 2)[-2])
     except (ValueError, IndexError):
         return False
+    return pid_alive(pid)
+
+
+def pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except PermissionError:
-        return True
+    except (PermissionError, OverflowError, ValueError):
+        return True  # someone else's process, or a number that is no pid: leave its files alone
     return True

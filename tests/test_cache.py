@@ -86,6 +86,26 @@ def test_a_damaged_entry_is_detected_and_removed(tmp_path, damage):
     assert not entry.path.exists()
 
 
+def test_a_verified_entry_is_not_hashed_again_until_a_file_changes(tmp_path, monkeypatch):
+    import inaf_batch.cache as cache
+
+    store = CacheStore(tmp_path)
+    entry = _write(store)
+    hashed: list[str] = []
+    real = cache.file_sha256
+    monkeypatch.setattr(cache, "file_sha256", lambda path: hashed.append(path.name) or real(path))
+    assert store.lookup("metrics", "k1") is not None and hashed  # first use: every file hashed
+    hashed.clear()
+    assert store.lookup("metrics", "k1") is not None and not hashed  # unchanged since: trusted
+    table = entry.path / "table.parquet"
+    data = bytearray(table.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # same size, new mtime and ctime
+    time.sleep(0.01)
+    table.write_bytes(bytes(data))
+    assert store.lookup("metrics", "k1") is None and hashed  # hashed again, found damaged, removed
+    assert not entry.path.exists()
+
+
 def test_gc_removes_leftovers_of_dead_runs(tmp_path):
     store = CacheStore(tmp_path)
     _write(store)

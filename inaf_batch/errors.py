@@ -4,8 +4,20 @@ an internal error (exit 1)."""
 from __future__ import annotations
 
 
+_LINE_BREAKS = str.maketrans({c: repr(c)[1:-1] for c in "\n\r\v\f\x1c\x1d\x1e\x85\u2028\u2029"})
+
+
+def one_line(text: str) -> str:
+    """``text`` with its line breaks escaped: a name taken from a user's file (a topic, a field, a
+    file name) must not split a one-line error in two."""
+    return text.translate(_LINE_BREAKS)
+
+
 class InafError(Exception):
-    """Base of every error the package raises on purpose."""
+    """Base of every error the package raises on purpose; its message is always one line."""
+
+    def __str__(self) -> str:
+        return one_line(super().__str__())
 
 
 class InputError(InafError):

@@ -1,12 +1,17 @@
 """The files a run leaves in --out, made from the cached entries (so a fully cached run still
 writes them): trajectories in the ground truth's frame, the run manifest, metrics and plots.
-Each file is written to a temporary name and renamed, so a reader never sees half a file."""
+Each file is written to a temporary name and renamed, so a reader never sees half a file; the
+temporary files of a run killed meanwhile are removed by the next export into that folder. A
+file that cannot be written (read-only folder, full disk) is an InputError naming it."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import platform
+import re
+import shutil
 from collections.abc import Callable
 from importlib import metadata
 from pathlib import Path
@@ -16,8 +21,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from inaf_batch.cache import CacheEntry
+from inaf_batch.cache import CacheEntry, pid_alive
 from inaf_batch.dag import StageRecord
+from inaf_batch.errors import InputError
 from inaf_batch.evaluation.report import metrics_markdown, plot_segment_errors, plot_top_view
 from inaf_batch.evaluation.trajectory_io import write_kitti, write_tum
 from inaf_batch.geometry.frames import sensor_to_reference
@@ -39,14 +45,39 @@ def versions() -> dict[str, str]:
     return found
 
 
+_OUTPUT_STEMS = ("trajectory_kitti", "trajectory_tum", "trajectory", "result", "manifest", "metrics", "segment_errors",
+                 "fusion_weights", "map")
+# What _atomic names its temporary files (.STEM.tmp-PID.SUFFIX), and the folder a writer stages
+# beside such a name (..STEM.tmp-PID.SUFFIX.XXXXXXXX.partial); nothing else in --out is touched.
+_TMP_NAME = re.compile(rf"^\.\.?(?:{'|'.join(_OUTPUT_STEMS)})\.tmp-(\d+)(?:\.\w+)?(?:\.[^.]+\.partial)?$")
+
+
 def _atomic(path: Path, write: Callable[[Path], None]) -> None:
     tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")  # keeps the suffix for writers that read it
     try:
         write(tmp)
         os.replace(tmp, path)
+    except OSError as exc:
+        raise InputError(path, f"cannot be written ({exc.strerror or exc})") from None
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def _prepare(out: Path) -> None:
+    """--out made, and the temporary files of runs killed while exporting there removed."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(out, f"cannot be made ({exc.strerror or exc})") from None
+    with contextlib.suppress(OSError):  # an --out that cannot be cleaned fails on its first write, with a clear message
+        for path in out.iterdir():
+            found = _TMP_NAME.match(path.name)
+            if found and not pid_alive(int(found.group(1))):
+                if path.is_dir() and not path.is_symlink():
+                    shutil.rmtree(path, ignore_errors=True)
+                else:
+                    path.unlink()
 
 
 def _write_text(path: Path, text: str) -> None:
@@ -67,7 +98,7 @@ def export_run(
     context: dict[str, Any],
 ) -> dict[str, Any]:
     """Write every output the computed stages allow; return the run manifest."""
-    out.mkdir(parents=True, exist_ok=True)
+    _prepare(out)
     manifest: dict[str, Any] = {
         **context,
         "stages": [{"name": r.name, "key": r.key, "cached": r.cached, "seconds": r.seconds, "rows": r.rows} for r in records],
@@ -152,7 +183,8 @@ def _export_trajectory(out: Path, scans: CacheEntry, trajectory: CacheEntry, odo
         xyz = np.column_stack([table_map.column(c).to_numpy() for c in ("x", "y", "z")]).astype(np.float64)
         to_reference = poses[0] @ np.asarray(scans.meta["sensor_to_gt"], dtype=np.float64).reshape(4, 4)
         points = np.column_stack([xyz @ to_reference[:3, :3].T + to_reference[:3, 3], table_map.column("intensity").to_numpy()])
-    write_result_mcap(stamps, poses, out / "result.mcap", frame_id=f"inaf_{frame}", odometry_poses=before, map_points=points)
+    _atomic(out / "result.mcap", lambda tmp: write_result_mcap(stamps, poses, tmp, frame_id=f"inaf_{frame}", odometry_poses=before,
+                                                               map_points=points))  # its own staging lies beside tmp: removed if killed
 
 
 def _export_map(out: Path, cloud: CacheEntry) -> list[str]:

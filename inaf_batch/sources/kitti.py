@@ -61,9 +61,19 @@ def locate(input_path: Path, sequence: str | None) -> KittiLayout:
     raise InputError(path, "not a KITTI odometry folder (expected sequences/NN/velodyne/ or velodyne/)")
 
 
+def _read_text(path: Path) -> str:
+    """A small text file of the sequence; bytes that are not UTF-8 are the user's file, not our bug."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(path, f"not a text file (byte {exc.start} is not UTF-8)") from None
+    except OSError as exc:
+        raise InputError(path, f"cannot be read ({exc.strerror or exc})") from None
+
+
 def read_calib(path: Path) -> np.ndarray:
     """Tr (velodyne -> left camera) as 4x4; the other projection lines are not needed here."""
-    lines = path.read_text().splitlines()
+    lines = _read_text(path).splitlines()
     for number, line in enumerate(lines, start=1):
         key, _, values = line.partition(":")
         if key.strip() not in ("Tr", "Tr_velo_to_cam"):
@@ -76,7 +86,9 @@ def read_calib(path: Path) -> np.ndarray:
             raise InputError(path, f"Tr needs 12 finite numbers, found {numbers.size}", line=number)
         tr = np.eye(4)
         tr[:3, :4] = numbers.reshape(3, 4)
-        if abs(np.linalg.det(tr[:3, :3]) - 1.0) > 1e-3:
+        with np.errstate(all="ignore"):  # huge values overflow the determinant: an error below, not a warning on stderr
+            det = np.linalg.det(tr[:3, :3])
+        if not abs(det - 1.0) <= 1e-3:  # written so that a NaN determinant fails too
             raise InputError(path, "Tr's rotation is not a rotation (determinant is not 1)", line=number)
         return tr
     raise InputError(path, "no 'Tr:' line (velodyne -> camera transform)")
@@ -84,7 +96,7 @@ def read_calib(path: Path) -> np.ndarray:
 
 def read_times(path: Path, expected: int) -> np.ndarray:
     stamps = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in enumerate(_read_text(path).splitlines(), start=1):
         if not line.strip():
             continue
         try:
@@ -101,12 +113,15 @@ def read_times(path: Path, expected: int) -> np.ndarray:
 
 def read_bin(path: Path) -> np.ndarray:
     """One scan as (N, 4) float32; a size that is not a whole number of points is an error."""
-    size = path.stat().st_size
-    if size == 0:
-        raise InputError(path, "empty scan (0 bytes)")
-    if size % POINT_BYTES:
-        raise InputError(path, f"size {size} bytes is not a multiple of {POINT_BYTES} (float32 x, y, z, intensity)")
-    return np.fromfile(path, dtype=np.float32).reshape(-1, 4)
+    try:
+        size = path.stat().st_size
+        if size == 0:
+            raise InputError(path, "empty scan (0 bytes)")
+        if size % POINT_BYTES:
+            raise InputError(path, f"size {size} bytes is not a multiple of {POINT_BYTES} (float32 x, y, z, intensity)")
+        return np.fromfile(path, dtype=np.float32).reshape(-1, 4)
+    except OSError as exc:  # a folder or a dangling link named *.bin, an unreadable file
+        raise InputError(path, f"cannot be read ({exc.strerror or exc})") from None
 
 
 class KittiSource:

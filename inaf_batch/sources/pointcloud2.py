@@ -48,6 +48,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from inaf_batch.errors import one_line
+
 # --- ROS PointField datatype codes and their numpy dtypes ----------------------------------------
 
 INT8 = 1
@@ -322,7 +324,7 @@ def encode(
 #   ``reflectivity``; 0 when none), the time (the first of ``offset_time``, ``time``, ``t``,
 #   ``timestamp``) and ``ring`` (else ``line``). Any datatype is cast to float32 as is (no
 #   scaling: a UINT8 intensity stays 0..255).
-# - Size. ``point_step`` > 0. Unorganised (``height == 1``) clouds need ``width * point_step``
+# - Size. 0 < ``point_step`` < 2**31. Unorganised (``height == 1``) clouds need ``width * point_step``
 #   bytes; ``row_step`` is not used (publishers get it wrong and it means nothing there).
 #   Organised clouds need ``row_step >= width * point_step`` and ``row_step * (height - 1) +
 #   width * point_step`` bytes (the last row's padding may be missing); rows are read at
@@ -349,6 +351,7 @@ TIME_FIELDS = ("offset_time", "time", "t", "timestamp")
 INTENSITY_FIELDS = ("intensity", "i", "reflectivity")
 RING_FIELDS = ("ring", "line")
 TIME_FIT_S = 1.0
+MAX_POINT_STEP = 2**31 - 1  # a numpy structured dtype's itemsize is a C int
 _UNITS = (("s", 1.0), ("us", 1e-6), ("ns", 1e-9))
 
 
@@ -357,6 +360,7 @@ class CloudError(ValueError):
     (the source adds the file, topic and message index)."""
 
     def __init__(self, problem: str) -> None:
+        problem = one_line(problem)  # field names come from the log
         super().__init__(problem)
         self.problem = problem
 
@@ -472,6 +476,8 @@ def _layout(fields: Iterable[object], point_step: object, row_step: object, widt
     row_step = _int(row_step, "row_step")
     if point_step == 0:
         raise CloudError("point_step is 0")
+    if point_step > MAX_POINT_STEP:  # numpy cannot lay out such a point, even for an empty cloud
+        raise CloudError(f"point_step {point_step} is larger than {MAX_POINT_STEP}")
     try:
         fields = list(fields)  # type: ignore[arg-type]
     except TypeError:
@@ -551,7 +557,7 @@ def decode(
     roles = list(used)
     try:
         dtype = structured_dtype([PointField(role, f.offset, f.datatype, 1) for role, f in used.items()], point_step, bool(is_bigendian))
-    except ValueError as err:  # not reached after _plan's checks; kept so decode raises CloudError only
+    except (ValueError, OverflowError) as err:  # not reached after _plan's checks; kept so decode raises CloudError only
         raise CloudError(str(err)) from None
     n = width * height
     if n == 0:

@@ -331,6 +331,36 @@ def ablate(data: Path, sequences: str, out: Path, weights: Path | None, frames: 
     click.echo(f"written: {out / 'ablation.md'}, {out / 'ablation.json'} ({len(report['rows'])} methods)")
 
 
+@main.command()
+@click.option("--kitti-root", required=True, type=click.Path(path_type=Path), help="KITTI odometry root with sequences/ and poses/ (e.g. made by `inaf-batch simulate`).")
+@click.option("--sequences", default="00-10", show_default=True, help="Sequences to run: 00-10, 04,06 or 00-02,05.")
+@click.option("--pipeline", default="icp", show_default=True, help="Name in pipelines/ or a path to a pipeline TOML file.")
+@click.option("--out", type=click.Path(path_type=Path), required=True, help="Folder for regression.json, regression.md, plots/ and each sequence's run (NN/).")
+@click.option("--baseline", type=click.Path(path_type=Path), help="Baseline to gate on: a regression.json (or the file --update-baseline writes).")
+@click.option("--tolerance", type=float, default=0.05, show_default=True, help="Relative: t_err_pct, r_err_deg_per_100m or ate_rmse_m above baseline x (1 + tolerance) fails; frames/s is reported, never gated.")
+@click.option("--update-baseline", is_flag=True, help="Write this run to --baseline (not when a sequence failed); the gate then only reports.")
+@click.option("--frames", help="Frames A:B of every sequence.")
+@click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE", help="Override a stage setting in every sequence's run (repeatable).")
+@click.option("--executor", "executor_kind", type=click.Choice(["local", "ray"]), default="local", show_default=True, help="A process pool here, or one Ray task per sequence.")
+@click.option("--address", help="Ray cluster to run on (HEAD:6379, or auto); without it Ray starts locally for the run.")
+@click.option("--jobs", type=int, help="Sequences at a time (local) or CPUs of the Ray started for the run [default: all cores].")
+@click.option("--cache-dir", type=click.Path(path_type=Path), help="Stage cache shared by every sequence (on a cluster: storage every node mounts at this path) [default: $INAF_CACHE_DIR or ./.inaf-cache].")
+@friendly_errors
+def regress(kitti_root: Path, sequences: str, pipeline: str, out: Path, baseline: Path | None, tolerance: float, update_baseline: bool,
+            frames: str | None, overrides: tuple[str, ...], executor_kind: str, address: str | None, jobs: int | None, cache_dir: Path | None) -> None:
+    """Run KITTI sequences through a pipeline, report the metrics and gate them on a baseline.
+
+    Exit 0 when every sequence ran and no gated metric is worse than the baseline by more than
+    the tolerance, 1 when one is (or a sequence failed), 2 on bad input."""
+    from inaf_batch.regression import RegressionRequest, make_executor, parse_sequences, run_regression
+
+    request = RegressionRequest(kitti_root, parse_sequences(sequences), pipeline, out, frames=frames, overrides=overrides, cache_dir=cache_dir,
+                                baseline=baseline, tolerance=tolerance, update_baseline=update_baseline)
+    result = run_regression(request, make_executor(executor_kind, address=address, jobs=jobs), progress=lambda line: click.echo(line, err=True))
+    click.echo(result.summary)
+    sys.exit(result.exit_code)
+
+
 @main.command("eval")
 @click.option("--gt", "gt_path", required=True, type=click.Path(path_type=Path), help="Ground-truth trajectory.")
 @click.option("--est", "est_path", required=True, type=click.Path(path_type=Path), help="Estimated trajectory.")

@@ -6,7 +6,7 @@
 #   4. run it with a degraded ICP setting (--set): the gate fails (exit 1) and regression.md says
 #      which metric of which sequence got worse, and by how much.
 # Settings (environment): FRAMES (200), SEQUENCES ("00 01 ... 10"), EXECUTOR (local or ray),
-# JOBS (cores), OUT (out/nightly), DEGRADE (the --set of step 4).
+# JOBS (cores), OUT (out/nightly), PIPELINE (icp), DEGRADE (the --set of step 4).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=.venv/bin/inaf-batch
@@ -15,12 +15,13 @@ SEQUENCES=${SEQUENCES:-"00 01 02 03 04 05 06 07 08 09 10"}
 EXECUTOR=${EXECUTOR:-local}
 JOBS=${JOBS:-$(nproc)}
 OUT=${OUT:-out/nightly}
+PIPELINE=${PIPELINE:-icp}   # the geometric pipeline, twice as fast; PIPELINE=inaf for the paper's method
 # A 3 m ICP voxel instead of 1 m: a plausible "someone changed a default" regression (on
 # simulated 02, 04, 06 it raised t_err by up to 260 % and ATE by up to 190 %).
 DEGRADE=${DEGRADE:-icp_qe.voxel_size=3.0}
 ROOT=$OUT/kitti-$FRAMES   # one root per frame count, so changing FRAMES never mixes drives
 LIST=$(echo $SEQUENCES | tr ' ' ',')
-COMMON=(--kitti-root "$ROOT" --sequences "$LIST" --executor "$EXECUTOR" --jobs "$JOBS" --cache-dir "$OUT/cache")
+COMMON=(--kitti-root "$ROOT" --sequences "$LIST" --pipeline "$PIPELINE" --executor "$EXECUTOR" --jobs "$JOBS" --cache-dir "$OUT/cache")
 
 echo "== 1. simulate KITTI $LIST, $FRAMES frames each, into $ROOT"
 for s in $SEQUENCES; do

@@ -1,7 +1,7 @@
 """The library front door: what `inaf-batch run` and `inaf-batch stages` do, callable from Python.
 
     import inaf_batch
-    result = inaf_batch.run("path/to/kitti", sequence="00", pipeline="icp", out="out/00")
+    result = inaf_batch.run("path/to/kitti", sequence="00", out="out/00")  # pipeline="inaf"
     print(result.metrics["t_err_pct"], [r.cached for r in result.records])
 """
 
@@ -14,13 +14,12 @@ from typing import Any
 
 from inaf_batch import dag
 from inaf_batch.cache import CacheStore, default_cache_dir
-from inaf_batch.config import Pipeline, load_pipeline, parse_override
+from inaf_batch.config import DEFAULT_PIPELINE, Pipeline, load_pipeline, parse_override
 from inaf_batch.errors import InputError
 from inaf_batch.export import export_run
 from inaf_batch.sources.base import FrameSelection, Source
 from inaf_batch.sources import detect
 
-DEFAULT_PIPELINE = "icp"
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,7 @@ from typing import Any
 import click
 
 from inaf_batch import __version__
+from inaf_batch.config import DEFAULT_PIPELINE
 from inaf_batch.errors import CacheError, InafError, InputError
 
 EXIT_INTERNAL = 1
@@ -80,7 +81,7 @@ def input_options(command: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--topic", help="PointCloud2 topic of a ROS log (needed when it has several)."),
         click.option("--gt-topic", help="Ground-truth topic of a ROS log: PoseStamped, Odometry or /tf (guessed when unambiguous; 'none' for no ground truth)."),
         click.option("--frames", help="Frames A:B (B exclusive, either side optional), e.g. 0:150."),
-        click.option("--pipeline", default="icp", show_default=True, help="Name in pipelines/ or a path to a pipeline TOML file."),
+        click.option("--pipeline", default=DEFAULT_PIPELINE, show_default=True, help="Name in pipelines/ (inaf: the paper's method; icp: geometric only, twice as fast) or a path to a pipeline TOML file."),
         click.option("--cache-dir", type=click.Path(path_type=Path), help="Cache of stage outputs [default: $INAF_CACHE_DIR or ./.inaf-cache]."),
         click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE", help="Override a stage setting, e.g. icp_qe.voxel_size=0.8 (repeatable)."),
     ]
@@ -334,7 +335,7 @@ def ablate(data: Path, sequences: str, out: Path, weights: Path | None, frames: 
 @main.command()
 @click.option("--kitti-root", required=True, type=click.Path(path_type=Path), help="KITTI odometry root with sequences/ and poses/ (e.g. made by `inaf-batch simulate`).")
 @click.option("--sequences", default="00-10", show_default=True, help="Sequences to run: 00-10, 04,06 or 00-02,05.")
-@click.option("--pipeline", default="icp", show_default=True, help="Name in pipelines/ or a path to a pipeline TOML file.")
+@click.option("--pipeline", default=DEFAULT_PIPELINE, show_default=True, help="Name in pipelines/ (inaf: the paper's method; icp: geometric only, twice as fast) or a path to a pipeline TOML file.")
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="Folder for regression.json, regression.md, plots/ and each sequence's run (NN/).")
 @click.option("--baseline", type=click.Path(path_type=Path), help="Baseline to gate on: a regression.json (or the file --update-baseline writes).")
 @click.option("--tolerance", type=float, default=0.05, show_default=True, help="Relative: t_err_pct, r_err_deg_per_100m or ate_rmse_m above baseline x (1 + tolerance) fails; frames/s is reported, never gated.")

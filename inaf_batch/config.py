@@ -34,6 +34,7 @@ class Pipeline:
     sections: dict[str, dict[str, Any]] = field(default_factory=dict)
 
 
+DEFAULT_PIPELINE = "inaf"  # the paper's method, loop closure included
 BACKEND_STAGES = ("loops", "backend", "map_scans", "map")  # the paper's loop closure and what it feeds
 
 

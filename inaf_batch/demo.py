@@ -10,7 +10,7 @@ from inaf_batch import api
 from inaf_batch.simulate import simulate
 
 DEMO_TRAJECTORY = "loop"  # comes back to its start: the drive a loop closure needs
-BEST_PIPELINE = "icp"  # the best pipeline that exists so far
+
 
 
 def run_demo(
@@ -28,7 +28,6 @@ def run_demo(
     echo(f"simulated {drive.frames} scans of a {DEMO_TRAJECTORY} drive in {drive.seconds:.1f} s -> {drive.path}")
     return api.run(
         drive.input_path,
-        pipeline=BEST_PIPELINE,
         out=Path(out) / "run",
         cache_dir=cache_dir,
         progress=progress or api.dag.no_progress,

@@ -28,7 +28,7 @@ def run_dir(kitti_copy, tmp_path):
 
 def test_run_writes_every_output(run_dir):
     root, out, cache = run_dir
-    done = cli("run", "--input", root, "--sequence", "00", "--out", out, "--cache-dir", cache)
+    done = cli("run", "--pipeline", "icp", "--input", root, "--sequence", "00", "--out", out, "--cache-dir", cache)
     assert done.returncode == 0, done.stderr
     assert "ATE RMSE" in done.stdout
     for name in ["trajectory_kitti.txt", "trajectory_tum.txt", "trajectory.parquet", "manifest.json", "metrics.json", "metrics.md", "trajectory.png"]:
@@ -47,7 +47,7 @@ def test_result_mcap_reads_back_with_rosbags(run_dir):
     from rosbags.highlevel import AnyReader
 
     root, out, cache = run_dir
-    assert cli("run", "--input", root, "--sequence", "00", "--out", out, "--cache-dir", cache).returncode == 0
+    assert cli("run", "--pipeline", "icp", "--input", root, "--sequence", "00", "--out", out, "--cache-dir", cache).returncode == 0
     kitti = np.loadtxt(out / "trajectory_kitti.txt").reshape(-1, 3, 4)
     with AnyReader([out / "result.mcap"]) as reader:
         topics = {c.topic: c.msgtype for c in reader.connections}
@@ -60,19 +60,19 @@ def test_result_mcap_reads_back_with_rosbags(run_dir):
 
 def test_stages_shows_plan_and_cache_state(run_dir):
     root, out, cache = run_dir
-    before = cli("stages", "--input", root / "sequences" / "00", "--cache-dir", cache)
+    before = cli("stages", "--pipeline", "icp", "--input", root / "sequences" / "00", "--cache-dir", cache)
     assert before.returncode == 0 and before.stdout.count("to compute") == 4
-    cli("run", "--input", root / "sequences" / "00", "--out", out, "--cache-dir", cache)
-    after = cli("stages", "--input", root / "sequences" / "00", "--cache-dir", cache)
+    cli("run", "--pipeline", "icp", "--input", root / "sequences" / "00", "--out", out, "--cache-dir", cache)
+    after = cli("stages", "--pipeline", "icp", "--input", root / "sequences" / "00", "--cache-dir", cache)
     assert after.stdout.count("cached") == 4
-    changed = cli("stages", "--input", root / "sequences" / "00", "--cache-dir", cache, "--set", "icp_qe.voxel_size=0.9")
+    changed = cli("stages", "--pipeline", "icp", "--input", root / "sequences" / "00", "--cache-dir", cache, "--set", "icp_qe.voxel_size=0.9")
     lines = {line.split()[0]: line for line in changed.stdout.splitlines()[1:]}
     assert "cached" in lines["ingest"] and "to compute" in lines["icp_qe"] and "to compute" in lines["metrics"]
 
 
 def test_cache_ls_verify_gc(run_dir):
     root, out, cache = run_dir
-    cli("run", "--input", root, "--sequence", "00", "--out", out, "--cache-dir", cache)
+    cli("run", "--pipeline", "icp", "--input", root, "--sequence", "00", "--out", out, "--cache-dir", cache)
     listing = cli("cache", "ls", "--cache-dir", cache)
     assert listing.returncode == 0 and listing.stdout.count(" rows ") == 4
     assert cli("cache", "verify", "--cache-dir", cache).returncode == 0
@@ -88,7 +88,7 @@ def test_cache_ls_verify_gc(run_dir):
 
 def test_eval_matches_the_run(run_dir, tmp_path):
     root, out, cache = run_dir
-    cli("run", "--input", root, "--sequence", "00", "--out", out, "--cache-dir", cache)
+    cli("run", "--pipeline", "icp", "--input", root, "--sequence", "00", "--out", out, "--cache-dir", cache)
     report = tmp_path / "eval.json"
     done = cli("eval", "--gt", root / "poses" / "00.txt", "--est", out / "trajectory_kitti.txt", "--json", report)
     assert done.returncode == 0, done.stderr
@@ -100,13 +100,13 @@ def test_eval_matches_the_run(run_dir, tmp_path):
 @pytest.mark.parametrize(
     "args, message",
     [
-        (["run", "--input", "{root}/nowhere"], "nowhere: no such file or folder"),
-        (["run", "--input", "{root}", "--sequence", "42"], "sequences/42: no such sequence"),
-        (["run", "--input", "{root}", "--sequence", "00", "--pipeline", "nope"], "nope.toml: no such pipeline"),
-        (["run", "--input", "{root}", "--sequence", "00", "--set", "icp_qe.nonsense=1"], "unknown key icp_qe.nonsense"),
-        (["run", "--input", "{root}", "--sequence", "00", "--set", "nostage.key=1"], "no stage 'nostage'"),
-        (["run", "--input", "{root}", "--sequence", "00", "--frames", "a:b"], "--frames"),
-        (["run", "--input", "{root}", "--sequence", "00", "--force", "backend"], "stage 'backend': is not in this pipeline"),
+        (["run", "--pipeline", "icp", "--input", "{root}/nowhere"], "nowhere: no such file or folder"),
+        (["run", "--pipeline", "icp", "--input", "{root}", "--sequence", "42"], "sequences/42: no such sequence"),
+        (["run", "--pipeline", "icp", "--input", "{root}", "--sequence", "00", "--pipeline", "nope"], "nope.toml: no such pipeline"),
+        (["run", "--pipeline", "icp", "--input", "{root}", "--sequence", "00", "--set", "icp_qe.nonsense=1"], "unknown key icp_qe.nonsense"),
+        (["run", "--pipeline", "icp", "--input", "{root}", "--sequence", "00", "--set", "nostage.key=1"], "no stage 'nostage'"),
+        (["run", "--pipeline", "icp", "--input", "{root}", "--sequence", "00", "--frames", "a:b"], "--frames"),
+        (["run", "--pipeline", "icp", "--input", "{root}", "--sequence", "00", "--force", "backend"], "stage 'backend': is not in this pipeline"),
         (["eval", "--gt", "{root}/poses/00.txt", "--est", "{root}/sequences/00/times.txt"], "times.txt:1:"),
     ],
 )
@@ -121,7 +121,7 @@ def test_bad_input_is_one_line_and_exit_2(run_dir, args, message):
 
 def test_a_truncated_scan_fails_cleanly_and_keeps_the_cache(run_dir):
     root, out, cache = run_dir
-    assert cli("run", "--input", root, "--sequence", "00", "--out", out, "--cache-dir", cache, "--until", "ingest").returncode == 0
+    assert cli("run", "--pipeline", "icp", "--input", root, "--sequence", "00", "--out", out, "--cache-dir", cache, "--until", "ingest").returncode == 0
     extra = root / "sequences/00/velodyne/000005.bin"
     shutil.copy(root / "sequences/00/velodyne/000004.bin", extra)
     extra.write_bytes(extra.read_bytes()[:-3])
@@ -129,7 +129,7 @@ def test_a_truncated_scan_fails_cleanly_and_keeps_the_cache(run_dir):
         handle.write("0.6\n")
     with (root / "poses/00.txt").open("a") as handle:
         handle.write((root / "poses/00.txt").read_text().splitlines()[-1] + "\n")
-    done = cli("run", "--input", root, "--sequence", "00", "--out", out, "--cache-dir", cache)
+    done = cli("run", "--pipeline", "icp", "--input", root, "--sequence", "00", "--out", out, "--cache-dir", cache)
     assert done.returncode == 2 and "000005.bin: size" in done.stderr and "Traceback" not in done.stderr
     assert len(list((cache / "ingest").glob("*/manifest.json"))) == 1
     assert not list((cache / "ingest").glob(".tmp-*"))

@@ -36,7 +36,7 @@ def drive_from_standstill(tmp_path_factory):
 
 def _ate(path, tmp, deskewed: bool) -> float:
     name = "on" if deskewed else "off"
-    inaf_batch.run(path, out=tmp / name, cache_dir=tmp / "cache", overrides=[f"ingest.deskew={str(deskewed).lower()}"])
+    inaf_batch.run(path, pipeline="icp", out=tmp / name, cache_dir=tmp / "cache", overrides=[f"ingest.deskew={str(deskewed).lower()}"])
     return json.loads((tmp / name / "metrics.json").read_text())["ate_rmse_m"]
 
 

@@ -61,7 +61,7 @@ KILL_POINTS: list[tuple[str, State]] = [
 
 
 def _run_args(drive: Path, out: Path, cache: Path) -> list[object]:
-    return ["run", "--input", drive, "--sequence", "00", "--out", out, "--cache-dir", cache]
+    return ["run", "--pipeline", "icp", "--input", drive, "--sequence", "00", "--out", out, "--cache-dir", cache]
 
 
 def _kill_when(args: list[object], cache: Path, out: Path, state: State, timeout: float = 240) -> bool:

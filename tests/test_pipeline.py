@@ -90,9 +90,9 @@ def test_a_failing_stage_leaves_no_entry_and_keeps_the_rest(kitti_copy, tmp_path
 def test_streamed_and_sequential_runs_write_the_same_bytes(kitti_copy, tmp_path):
     """ingest hands its row groups to icp_qe while writing them; the entries must not depend on it."""
     root = kitti_copy(FRAMES)
-    streamed = inaf_batch.run(root, sequence="00", out=tmp_path / "a", cache_dir=tmp_path / "ca", overrides=["ingest.row_group_scans=1"])
-    inaf_batch.run(root, sequence="00", out=tmp_path / "b", cache_dir=tmp_path / "cb", until="ingest", overrides=["ingest.row_group_scans=1"])
-    sequential = inaf_batch.run(root, sequence="00", out=tmp_path / "b", cache_dir=tmp_path / "cb", overrides=["ingest.row_group_scans=1"])
+    streamed = inaf_batch.run(root, sequence="00", pipeline="icp", out=tmp_path / "a", cache_dir=tmp_path / "ca", overrides=["ingest.row_group_scans=1"])
+    inaf_batch.run(root, sequence="00", pipeline="icp", out=tmp_path / "b", cache_dir=tmp_path / "cb", until="ingest", overrides=["ingest.row_group_scans=1"])
+    sequential = inaf_batch.run(root, sequence="00", pipeline="icp", out=tmp_path / "b", cache_dir=tmp_path / "cb", overrides=["ingest.row_group_scans=1"])
     assert [r.cached for r in sequential.records] == [True, False, False, False]
     for a, b in zip(streamed.records, sequential.records):
         assert a.key == b.key
@@ -128,7 +128,7 @@ def test_two_runs_on_one_cache_at_once(kitti_copy, tmp_path):
     import sys
 
     root = kitti_copy(FRAMES)
-    command = [sys.executable, "-m", "inaf_batch.cli", "run", "--input", str(root), "--sequence", "00", "--cache-dir", str(tmp_path / "cache")]
+    command = [sys.executable, "-m", "inaf_batch.cli", "run", "--pipeline", "icp", "--input", str(root), "--sequence", "00", "--cache-dir", str(tmp_path / "cache")]
     runs = [subprocess.Popen([*command, "--out", str(tmp_path / f"out{i}")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
     for proc in runs:
         _, err = proc.communicate(timeout=300)

@@ -26,7 +26,7 @@ BIN = Path(sys.executable).parent / "inaf-batch"
 SEQUENCES = {"01": (630, 672), "04": (180, 256)}
 GATED = ("t_err_pct", "r_err_deg_per_100m", "ate_rmse_m")
 # Every run here: half the ICP work of the default voxel (and, on these drives, no less accurate).
-FAST = ("--set", "icp_qe.voxel_size=1.5")
+FAST = ("--pipeline", "icp", "--set", "icp_qe.voxel_size=1.5")
 
 
 def _simulate(root: Path, sequence: str, frames: tuple[int, int]) -> None:

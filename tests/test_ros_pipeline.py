@@ -61,7 +61,7 @@ def _tum_to_poses(rows: np.ndarray, to_lidar) -> np.ndarray:
 def kitti_run(tmp_path_factory):
     """The reference: the KITTI-folder run of the same four real scans."""
     tmp = tmp_path_factory.mktemp("kitti_run")
-    result = inaf_batch.run(SEQ, frames=f"0:{FRAMES}", out=tmp / "out", cache_dir=tmp / "cache")
+    result = inaf_batch.run(SEQ, pipeline="icp", frames=f"0:{FRAMES}", out=tmp / "out", cache_dir=tmp / "cache")
     return result, _lidar_motion_from_kitti_run(tmp / "out", read_calib(SEQ / "calib.txt"))
 
 
@@ -79,7 +79,7 @@ def test_ros_logs_match_the_kitti_folder_run(tmp_path, drive, kitti_run, layout)
     else:
         path = tmp_path / "drive.bag"
         write_bag1(drive, path, layout="velodyne_packed")
-    result = inaf_batch.run(path, out=tmp_path / "out", cache_dir=tmp_path / "cache", overrides=["ingest.deskew=false"])
+    result = inaf_batch.run(path, pipeline="icp", out=tmp_path / "out", cache_dir=tmp_path / "cache", overrides=["ingest.deskew=false"])
     reference, reference_motion = kitti_run
     motion = _lidar_motion_from_ros_run(tmp_path / "out")
     assert np.abs(motion[:, :3, 3] - reference_motion[:, :3, 3]).max() < 0.01

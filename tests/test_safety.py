@@ -73,7 +73,7 @@ def test_evil_names_write_nowhere_else_and_runs_are_deterministic(evil_log, tmp_
     before = _everything(base)
     runs = [tmp_path / "first", tmp_path / "second"]
     for cwd in runs:
-        code, stderr = _run_in(cwd, "run", "--input", str(evil_log), "--topic", LIDAR_TOPIC, "--out", "out", "--cache-dir", "cache")
+        code, stderr = _run_in(cwd, "run", "--pipeline", "icp", "--input", str(evil_log), "--topic", LIDAR_TOPIC, "--out", "out", "--cache-dir", "cache")
         assert code == 0, stderr
     made = _everything(base) - before
     allowed = [cwd / "out" for cwd in runs] + [cwd / "cache" for cwd in runs]
@@ -111,7 +111,7 @@ def test_a_checkpoint_that_would_run_code_is_refused_unrun(evil_log, tmp_path):
     pickled.write_bytes(pickle.dumps({"format": "inaf-batch-checkpoint", "version": 1, "state": _RunsCode(marker)}, protocol=2))
     torch.save({"format": "inaf-batch-checkpoint", "version": 1, "state": _RunsCode(marker)}, zipped)
     for checkpoint in (pickled, zipped):
-        code, stderr = _run_in(tmp_path / checkpoint.stem, "run", "--input", str(evil_log), "--topic", LIDAR_TOPIC, "--pipeline", "icp_qe",
+        code, stderr = _run_in(tmp_path / checkpoint.stem, "run", "--pipeline", "icp", "--input", str(evil_log), "--topic", LIDAR_TOPIC, "--pipeline", "icp_qe",
                                "--set", f'fusion.weights="{checkpoint}"', "--out", "out", "--cache-dir", "cache")
         assert code == 2 and len(stderr.splitlines()) == 1 and stderr.startswith(f"inaf-batch: error: {checkpoint}"), stderr
         assert not (tmp_path / checkpoint.stem / "out").exists()

@@ -30,7 +30,7 @@ def test_kitti_format_adds_sequences_and_runs(tmp_path):
     assert sorted(p.name for p in (root / "sequences").iterdir()) == ["04", "07"]
     assert len(list((root / "sequences/07/velodyne").glob("*.bin"))) == 3
     assert len((root / "poses/07.txt").read_text().splitlines()) == 3
-    ran = cli("run", "--input", root, "--sequence", "07", "--out", tmp_path / "out", "--cache-dir", tmp_path / "cache")
+    ran = cli("run", "--pipeline", "icp", "--input", root, "--sequence", "07", "--out", tmp_path / "out", "--cache-dir", tmp_path / "cache")
     assert ran.returncode == 0, ran.stderr
     metrics = json.loads((tmp_path / "out/metrics.json").read_text())
     assert metrics["frames"] == 3 and metrics["rpe_trans_m"] < 0.1
@@ -64,7 +64,7 @@ def test_ros_formats_read_back(tmp_path, fmt, produced):
 
         decoded = [m for m in read_ros2_messages(str(path)) if m.channel.topic == "/velodyne_points"]
         assert len(decoded) == 3 and decoded[0].ros_msg.width == clouds[0].width
-    ran = cli("run", "--input", path, "--out", tmp_path / "out", "--cache-dir", tmp_path / "cache")
+    ran = cli("run", "--pipeline", "icp", "--input", path, "--out", tmp_path / "out", "--cache-dir", tmp_path / "cache")
     assert ran.returncode == 0, ran.stderr
     assert np.loadtxt(tmp_path / "out/trajectory_kitti.txt").shape == (3, 12)
 

@@ -37,7 +37,7 @@ def drive(tmp_path_factory):
 def filled_cache(tmp_path_factory, drive):
     """A cache holding every stage of the drive's run."""
     cache = tmp_path_factory.mktemp("filled") / "cache"
-    done = cli("run", "--input", drive, "--out", cache.parent / "out", "--cache-dir", cache)
+    done = cli("run", "--pipeline", "icp", "--input", drive, "--out", cache.parent / "out", "--cache-dir", cache)
     assert done.returncode == 0, done.stderr
     return cache
 
@@ -103,7 +103,7 @@ def _no_partial_file(out: Path) -> None:
 def test_read_only_cache(drive, tmp_path):
     cache, out = tmp_path / "cache", tmp_path / "out"
     cache.mkdir()
-    done = _run_read_only(cache, "run", "--input", drive, "--out", out, "--cache-dir", cache)
+    done = _run_read_only(cache, "run", "--pipeline", "icp", "--input", drive, "--out", out, "--cache-dir", cache)
     line = error_line(done.stderr)
     assert done.returncode == 1 and line.startswith(f"inaf-batch: error: {cache}/ingest: cannot write the cache ("), line
     assert list(cache.iterdir()) == [] and not out.exists()
@@ -112,7 +112,7 @@ def test_read_only_cache(drive, tmp_path):
 def test_read_only_out(drive, filled_cache, tmp_path):
     out = tmp_path / "out"
     out.mkdir()
-    done = _run_read_only(out, "run", "--input", drive, "--out", out, "--cache-dir", filled_cache)
+    done = _run_read_only(out, "run", "--pipeline", "icp", "--input", drive, "--out", out, "--cache-dir", filled_cache)
     line = error_line(done.stderr)
     assert done.returncode == 2 and line.startswith(f"inaf-batch: error: {out}/trajectory_kitti.txt: cannot be written ("), line
     assert list(out.iterdir()) == []
@@ -121,7 +121,7 @@ def test_read_only_out(drive, filled_cache, tmp_path):
 
 def test_disk_full_while_writing_the_cache(drive, tmp_path):
     cache, out = tmp_path / "cache", tmp_path / "out"
-    done = _with_file_size_limit(200_000, "run", "--input", drive, "--out", out, "--cache-dir", cache)  # a scan is 2 MB
+    done = _with_file_size_limit(200_000, "run", "--pipeline", "icp", "--input", drive, "--out", out, "--cache-dir", cache)  # a scan is 2 MB
     line = error_line(done.stderr)
     assert done.returncode == 1 and line.startswith(f"inaf-batch: error: {cache}/ingest: writing the ingest entry failed ("), line
     assert "File too large" in line
@@ -134,7 +134,7 @@ def test_disk_full_while_writing_the_outputs(drive, filled_cache, tmp_path):
     limit = max(size for name, size in written.items() if name not in ("trajectory.png", "manifest.json")) + 1
     assert limit < written["trajectory.png"]
     out = tmp_path / "out"
-    done = _with_file_size_limit(limit, "run", "--input", drive, "--out", out, "--cache-dir", filled_cache)
+    done = _with_file_size_limit(limit, "run", "--pipeline", "icp", "--input", drive, "--out", out, "--cache-dir", filled_cache)
     line = error_line(done.stderr)
     assert done.returncode == 2 and line.startswith(f"inaf-batch: error: {out}/trajectory.png: cannot be written (File too large)"), line
     _no_partial_file(out)

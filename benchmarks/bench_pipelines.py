@@ -1,5 +1,6 @@
 """Throughput of every pipeline, cold (nothing cached), on one simulated drive, with each stage's
-share, beside KISS-ICP on the same scans (goal: `inaf` at least 10 frames/s on 2 cores).
+share, beside KISS-ICP on the same scans (goal: `inaf` at least 10 frames/s on 2 cores). `inaf` is
+the default pipeline, loop closure and map included; `inaf_nolc` is its odometry alone.
 
     .venv/bin/python benchmarks/bench_pipelines.py [--frames 200] [--trajectory kitti:10] [--seed 2]
 
@@ -16,6 +17,7 @@ from pathlib import Path
 
 import inaf_batch
 from inaf_batch.cache import CacheStore
+from inaf_batch.config import load_pipeline, with_loop_closure
 from inaf_batch.simulate import simulate
 
 PIPELINES = ("icp", "icp_qe", "direct", "attention", "inaf")
@@ -48,13 +50,15 @@ def main() -> None:
         root = Path(tmp) / "drive"
         simulate(args.trajectory, root, frames=f"0:{args.frames}", fmt="kitti", seed=args.seed, sequence="00")
         print(f"{args.trajectory}, {args.frames} frames, seed {args.seed}; cold runs, ms per frame by stage:")
-        for pipeline, overrides in [*[(p, {}) for p in PIPELINES], ("inaf", {"fusion.adapt": False})]:
-            cache = Path(tmp) / f"cache-{pipeline}-{len(overrides)}"
+        odometry_only = with_loop_closure(load_pipeline("inaf"), False)
+        runs = [*[(load_pipeline(p), {}) for p in PIPELINES], (odometry_only, {}), (odometry_only, {"fusion.adapt": False})]
+        for pipeline, overrides in runs:
+            cache = Path(tmp) / f"cache-{pipeline.name}-{len(overrides)}"
             result = inaf_batch.run(root, sequence="00", pipeline=pipeline, out=Path(tmp) / "out", cache_dir=cache, overrides=overrides)
             seconds = stage_seconds(result, cache)
             total = sum(seconds.values())
             parts = ", ".join(f"{name} {1000 * s / args.frames:.1f}" for name, s in seconds.items() if s > 0.0005 * args.frames)
-            label = pipeline + (" (adapt off)" if overrides else "")
+            label = pipeline.name + (" (adapt off)" if overrides else "")
             print(f"  {label:<18} {args.frames / total:6.2f} frames/s   t_err {result.metrics['t_err_pct']}   [{parts}]")
         fps = kiss_fps(root, args.frames)
         if fps is not None:

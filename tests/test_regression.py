@@ -26,7 +26,7 @@ BIN = Path(sys.executable).parent / "inaf-batch"
 SEQUENCES = {"01": (630, 672), "04": (180, 256)}
 GATED = ("t_err_pct", "r_err_deg_per_100m", "ate_rmse_m")
 # Every run here: half the ICP work of the default voxel (and, on these drives, no less accurate).
-FAST = ("--pipeline", "icp", "--set", "icp_qe.voxel_size=1.5")
+FAST = ("--pipeline", "icp", "--set", "icp_qe.voxel_size=1.5")  # first, so that a test's own --pipeline wins
 
 
 def _simulate(root: Path, sequence: str, frames: tuple[int, int]) -> None:
@@ -66,13 +66,13 @@ def world(tmp_path_factory):
 def regress(*args: object) -> subprocess.CompletedProcess:
     """The console script in its own process: a separate Ray driver, as a nightly job is."""
     command = [str(BIN)] if BIN.exists() else [sys.executable, "-m", "inaf_batch.cli"]
-    return subprocess.run([*command, "regress", *map(str, args), *FAST], capture_output=True, text=True, timeout=300)
+    return subprocess.run([*command, "regress", *FAST, *map(str, args)], capture_output=True, text=True, timeout=300)
 
 
 def regress_here(*args: object):
     """The command in this process: it uses the module's Ray as it finds it connected, and that
     driver's workers stay warm from one call to the next."""
-    return CliRunner().invoke(main, ["regress", *map(str, args), *FAST])
+    return CliRunner().invoke(main, ["regress", *FAST, *map(str, args)])
 
 
 @pytest.fixture(scope="module")

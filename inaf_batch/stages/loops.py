@@ -6,6 +6,8 @@ only the backend."""
 
 from __future__ import annotations
 
+import os
+import tempfile
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,22 +37,57 @@ class LoopsConfig:
     max_separation: float = 10.0  # m: a candidate the odometry puts further apart than this plus the drift allowance is not verified
 
 
+class SpilledScans:
+    """Thinned scans kept in an unlinked temporary file instead of memory, so that the stage's
+    memory stays flat however long the drive (about 200 kB a scan: 0.9 GB for 4,541 scans)."""
+
+    def __init__(self) -> None:
+        self._file = tempfile.TemporaryFile()
+        self._spans: list[tuple[int, int]] = []
+        self._end = 0
+
+    def append(self, points: np.ndarray) -> None:
+        data = np.ascontiguousarray(points, dtype=np.float32).tobytes()
+        os.pwrite(self._file.fileno(), data, self._end)
+        self._spans.append((self._end, len(points)))
+        self._end += len(data)
+
+    def __getitem__(self, index: int) -> np.ndarray:
+        offset, count = self._spans[index]
+        return np.frombuffer(os.pread(self._file.fileno(), 12 * count, offset), dtype=np.float32).reshape(count, 3)
+
+    def close(self) -> None:
+        self._file.close()
+
+
 def compute(ctx: StageContext) -> None:
     from inaf_batch.backend.scan_context import ScanContextConfig, ScanContextDatabase
-    from inaf_batch.backend.verify import VerifyConfig, verify
-    from inaf_batch.registration.voxel_map import voxel_down_sample
+    from inaf_batch.backend.verify import VerifyConfig
 
     c: LoopsConfig = ctx.config
     database = ScanContextDatabase(ScanContextConfig(rings=c.rings, sectors=c.sectors, max_radius=c.max_radius,
                                                      exclude_recent=c.exclude_recent, candidates=c.candidates, tree_every=c.tree_every))
     check = VerifyConfig(voxel_size=c.verify_voxel, min_fitness=c.min_fitness, max_rmse=c.max_rmse)
-    scans = ctx.inputs["ingest"]
     odometry = poses_column(ctx.inputs["odometry"].read_table(columns=["pose"]), "pose")
     travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(odometry[:, :3, 3], axis=0), axis=1))])
-    kept: list[np.ndarray] = []
+    kept = SpilledScans()
+    try:
+        rows = _candidates(ctx, database, check, odometry, travelled, kept)
+    finally:
+        kept.close()
+    ctx.output.write_table(_table(rows))
+    ctx.output.meta.update({"candidates": len(rows), "verified": sum(r["verified"] for r in rows)})
+
+
+def _candidates(ctx: StageContext, database, check, odometry: np.ndarray, travelled: np.ndarray, kept: SpilledScans) -> list[dict]:
+    from inaf_batch.backend.verify import verify
+    from inaf_batch.registration.voxel_map import voxel_down_sample
+
+    c: LoopsConfig = ctx.config
+    scans = ctx.inputs["ingest"]
     rows: list[dict] = []
     for index, (_, _, points, _) in enumerate(ctx.progress(prefetch(iter_points(scans), depth=2), scans.rows, "loops")):
-        kept.append(voxel_down_sample(np.asarray(points[:, :3], dtype=np.float64), 0.5 * c.kept_voxel).astype(np.float32))
+        kept.append(voxel_down_sample(np.asarray(points[:, :3], dtype=np.float64), 0.5 * c.kept_voxel))
         candidate = database.add(index, points)
         if candidate is None:
             continue
@@ -72,8 +109,7 @@ def compute(ctx: StageContext) -> None:
             row.update(fitness=result.fitness, rmse=result.rmse, verified=not reason, reason=reason,
                        relative=result.relative.reshape(-1))
         rows.append(row)
-    ctx.output.write_table(_table(rows))
-    ctx.output.meta.update({"candidates": len(rows), "verified": sum(r["verified"] for r in rows)})
+    return rows
 
 
 def _table(rows: list[dict]) -> pa.Table:

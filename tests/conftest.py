@@ -9,6 +9,19 @@ DATA = Path(__file__).parent / "data"
 REAL_KITTI = DATA / "kitti_real_00_f01-10"
 
 
+def copy_real_kitti(root: Path, frames: int) -> Path:
+    """A KITTI root with the first `frames` real scans of tests/data (calib, times, poses)."""
+    seq = root / "sequences" / "00"
+    (seq / "velodyne").mkdir(parents=True)
+    (root / "poses").mkdir()
+    for i in range(frames):
+        shutil.copy(REAL_KITTI / "sequences/00/velodyne" / f"{i:06d}.bin", seq / "velodyne")
+    shutil.copy(REAL_KITTI / "sequences/00/calib.txt", seq)
+    for src, dst in ((REAL_KITTI / "sequences/00/times.txt", seq / "times.txt"), (REAL_KITTI / "poses/00.txt", root / "poses/00.txt")):
+        dst.write_text("\n".join(src.read_text().splitlines()[:frames]) + "\n")
+    return root
+
+
 @pytest.fixture
 def kitti_copy(tmp_path: Path):
     """A writable copy of the real KITTI sample with the first `n` scans (all ten by default)."""
@@ -16,17 +29,6 @@ def kitti_copy(tmp_path: Path):
     made = iter(range(1000))
 
     def make(n: int = 10) -> Path:
-        root = tmp_path / f"kitti{next(made)}"
-        seq = root / "sequences" / "00"
-        (seq / "velodyne").mkdir(parents=True)
-        (root / "poses").mkdir()
-        for i in range(n):
-            shutil.copy(REAL_KITTI / "sequences/00/velodyne" / f"{i:06d}.bin", seq / "velodyne")
-        shutil.copy(REAL_KITTI / "sequences/00/calib.txt", seq)
-        times = (REAL_KITTI / "sequences/00/times.txt").read_text().splitlines()[:n]
-        (seq / "times.txt").write_text("\n".join(times) + "\n")
-        poses = (REAL_KITTI / "poses/00.txt").read_text().splitlines()[:n]
-        (root / "poses" / "00.txt").write_text("\n".join(poses) + "\n")
-        return root
+        return copy_real_kitti(tmp_path / f"kitti{next(made)}", n)
 
     return make

@@ -6,13 +6,12 @@ from __future__ import annotations
 import json
 import os
 import re
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 from typing import Any
 
-from .conftest import REAL_KITTI
+from .conftest import copy_real_kitti
 
 BIN = Path(sys.executable).parent / "inaf-batch"
 ERROR = "inaf-batch: error: "
@@ -32,17 +31,7 @@ def cli(*args: object, timeout: float = 300, **kwargs: Any) -> subprocess.Comple
     return subprocess.run(command(*args), capture_output=True, text=True, timeout=timeout, env=environment(), **kwargs)
 
 
-def copy_drive(root: Path, frames: int) -> Path:
-    """A KITTI root with the first `frames` real scans of tests/data (calib, times, poses)."""
-    seq = root / "sequences" / "00"
-    (seq / "velodyne").mkdir(parents=True)
-    (root / "poses").mkdir()
-    for i in range(frames):
-        shutil.copy(REAL_KITTI / "sequences/00/velodyne" / f"{i:06d}.bin", seq / "velodyne")
-    shutil.copy(REAL_KITTI / "sequences/00/calib.txt", seq)
-    for src, dst in ((REAL_KITTI / "sequences/00/times.txt", seq / "times.txt"), (REAL_KITTI / "poses/00.txt", root / "poses/00.txt")):
-        dst.write_text("\n".join(src.read_text().splitlines()[:frames]) + "\n")
-    return root
+copy_drive = copy_real_kitti
 
 
 def error_line(stderr: str) -> str:

@@ -12,7 +12,7 @@ import pyarrow as pa
 from inaf_batch.dag import Stage, StageContext, register
 from inaf_batch.geometry import se3
 from inaf_batch.schemas import load_schema
-from inaf_batch.stages.tables import fixed_column, poses_column
+from inaf_batch.stages.tables import fixed_column, fixed_values, poses_column
 
 
 @dataclass(frozen=True)
@@ -39,11 +39,17 @@ def quality_sigmas(registration: pa.Table, rotation: float, translation: float, 
     """(N-1, 6) sigmas, rotation first: the fixed ones scaled per edge by sqrt(median(I) / I), where
     I = smallest eigenvalue of the ICP normal matrix / inlier RMSE^2 is the edge's information in its
     weakest direction; clipped to [1/clip, clip] times the fixed sigmas."""
-    eigenvalues = np.stack(registration.column("eigenvalues").to_numpy(zero_copy_only=False))[1:, 0]
+    eigenvalues = fixed_values(registration, "eigenvalues", 6)[1:, 0]
     rmse = registration.column("inlier_rmse").to_numpy()[1:]
     information = np.maximum(eigenvalues, 1e-9) / np.maximum(rmse, 1e-3) ** 2
     scale = np.clip(np.sqrt(np.median(information) / information), 1.0 / clip, clip)
     return scale[:, None] * np.array([rotation] * 3 + [translation] * 3)
+
+
+def chosen_loops(loops: pa.Table, threshold: float) -> list[int]:
+    """Rows of the loops table that become loop factors: verified and closer than ``threshold``."""
+    verdicts = zip(loops.column("distance").to_pylist(), loops.column("verified").to_pylist())
+    return [i for i, (distance, verified) in enumerate(verdicts) if verified and distance < threshold]
 
 
 def compute(ctx: StageContext) -> None:
@@ -53,8 +59,7 @@ def compute(ctx: StageContext) -> None:
     trajectory = ctx.inputs["odometry"].read_table(columns=["frame", "stamp", "pose"])
     poses = poses_column(trajectory, "pose")
     loops = ctx.inputs["loops"].read_table()
-    chosen = [i for i, (d, ok) in enumerate(zip(loops.column("distance").to_pylist(), loops.column("verified").to_pylist()))
-              if ok and d < c.loop_threshold]
+    chosen = chosen_loops(loops, c.loop_threshold)
     relative = poses_column(loops, "relative") if loops.num_rows else np.zeros((0, 4, 4))
     queries, matches = loops.column("query").to_numpy(), loops.column("match").to_numpy()
     edges = [LoopEdge(int(queries[i]), int(matches[i]), relative[i]) for i in chosen]

@@ -128,3 +128,18 @@ def test_map_scans_thinning_cuts_range_and_keeps_the_first_point_per_voxel():
     points = np.array([[0.1, 0.1, 0.1, 1.0], [0.2, 0.2, 0.2, 2.0], [0.6, 0.1, 0.1, 3.0], [70.0, 0.0, 0.0, 4.0]], dtype=np.float32)
     kept = thin(points, MapScansConfig(voxel=0.5, max_range=60.0))
     np.testing.assert_array_equal(kept[:, 3], [1.0, 3.0])
+
+
+def test_quality_sigmas_grow_where_the_icp_saw_less_and_stay_within_the_clip():
+    import pyarrow as pa
+
+    from inaf_batch.stages.backend import quality_sigmas
+    from inaf_batch.stages.tables import fixed_column
+
+    eigenvalues = np.array([[0.0] * 6, [100.0] * 6, [100.0] * 6, [1.0] * 6, [1e6] * 6])  # first row: the first scan
+    table = pa.table({"eigenvalues": fixed_column(eigenvalues, 6), "inlier_rmse": pa.array([0.0, 0.05, 0.05, 0.05, 0.05])})
+    sigmas = quality_sigmas(table, rotation=1e-4, translation=3e-2, clip=3.0)
+    assert sigmas.shape == (4, 6)
+    np.testing.assert_allclose(sigmas[:2], [[1e-4] * 3 + [3e-2] * 3] * 2)  # the median edge keeps the fixed sigmas
+    np.testing.assert_allclose(sigmas[2], [3e-4] * 3 + [9e-2] * 3)  # 100x less information: clipped at 3x
+    np.testing.assert_allclose(sigmas[3], [1e-4 / 3] * 3 + [1e-2] * 3)  # far more: clipped at 1/3

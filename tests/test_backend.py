@@ -1,5 +1,5 @@
 """The backend stages on a simulated drive that comes back to its start: Scan Context finds the
-revisit, ICP verifies it, gtsam closes the loop; a backend-only re-run with another threshold
+revisit, ICP verifies it, gtsam closes the loop without raising the ATE; a backend-only re-run with another threshold
 recomputes only the backend and the metrics. And the yaw hand-off from Scan Context to the
 verification ICP on a real scan turned in place."""
 
@@ -20,9 +20,8 @@ from tests.conftest import REAL_KITTI
 
 @pytest.fixture(scope="module")
 def loop_drive(tmp_path_factory):
-    root = tmp_path_factory.mktemp("loop")
-    simulate("loop", root, frames="0:300", fmt="kitti", seed=4, sequence="00")
-    return root
+    """The demo's loop as MCAP with per-point times, so that every stage reading scans deskews them."""
+    return simulate("loop", tmp_path_factory.mktemp("loop"), frames="0:300", fmt="mcap", seed=4).input_path
 
 
 def test_scan_context_yaw_seeds_the_verification(tmp_path):
@@ -40,9 +39,11 @@ def test_scan_context_yaw_seeds_the_verification(tmp_path):
 
 def test_loop_is_found_verified_and_closed_and_backend_reruns_alone(loop_drive, tmp_path):
     cache = tmp_path / "cache"
-    first = inaf_batch.run(loop_drive, sequence="00", pipeline="icp_lc", out=tmp_path / "run", cache_dir=cache)
+    first = inaf_batch.run(loop_drive, pipeline="icp_lc", out=tmp_path / "run", cache_dir=cache)
     metrics = first.metrics
     assert metrics["loops_accepted"] >= 1 and metrics["odometry_ate_rmse_m"] is not None
+    # the loop must not spread an error of the odometry's start over the whole drive (it did: 2.4x on the demo)
+    assert metrics["ate_rmse_m"] <= 1.1 * metrics["odometry_ate_rmse_m"], metrics
     from inaf_batch.cache import CacheStore
 
     store = CacheStore(cache)
@@ -72,7 +73,7 @@ def test_loop_is_found_verified_and_closed_and_backend_reruns_alone(loop_drive, 
         cloud = reader.deserialize(raw, connection.msgtype)
         assert cloud.width == rows and cloud.header.frame_id == "map"
 
-    again = inaf_batch.run(loop_drive, sequence="00", pipeline="icp_lc", out=tmp_path / "rerun", cache_dir=cache,
+    again = inaf_batch.run(loop_drive, pipeline="icp_lc", out=tmp_path / "rerun", cache_dir=cache,
                            only="backend", overrides={"backend.loop_threshold": 0.0})
     computed = [r.name for r in again.records if not r.cached]
     assert computed == ["backend", "map", "metrics"]

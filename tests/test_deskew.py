@@ -1,5 +1,6 @@
-"""Undoing the rolling sweep: exact against per-point SE(3) exponentials, and on a simulated MCAP
-drive with per-point times, deskewing (the default) lowers the error in a fast turn."""
+"""Undoing the rolling sweep: exact against per-point SE(3) exponentials; a drive that starts at
+speed registers its first frames as well as the rest; and on a simulated MCAP drive with per-point
+times, deskewing (the default) lowers the error in a fast turn."""
 
 from __future__ import annotations
 
@@ -10,7 +11,10 @@ import pytest
 
 import inaf_batch
 from inaf_batch.geometry import se3
-from inaf_batch.registration.deskew import deskew
+from inaf_batch.registration.deskew import DeskewingOdometry, deskew, sweep_motions
+from inaf_batch.registration.icp import ScanToMapOdometry
+from inaf_batch.sim.drive import DriveConfig, SimulatedDrive
+from inaf_batch.sim.sensor import Hdl64Config
 from inaf_batch.simulate import simulate
 
 
@@ -25,6 +29,36 @@ def test_deskew_is_the_interpolated_pose_of_each_point():
         assert np.allclose(out[i], pose[:3, :3] @ points[i] + pose[:3, 3], atol=1e-12)
     assert np.allclose(deskew(points, times, np.eye(4)), points)
     assert np.allclose(deskew(points, np.zeros(500), motion), points)
+
+
+def test_sweep_motions_give_the_first_scan_the_second_ones_motion():
+    poses = np.stack([se3.se3_exp(np.array([0, 0, 0.01 * k, 0.9 * k, 0, 0])) for k in range(4)])
+    motions = sweep_motions(poses)
+    assert np.allclose(motions[1:], se3.inverse(poses[:-1]) @ poses[1:])
+    assert np.allclose(motions[0], motions[1])
+    assert np.allclose(sweep_motions(poses[:1]), np.eye(4))
+
+
+def _forward_errors(poses: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """Per-pair forward error (m) of estimated against true relative poses."""
+    estimated, true = se3.inverse(poses[:-1]) @ poses[1:], se3.inverse(truth[:-1]) @ truth[1:]
+    return (se3.inverse(true) @ estimated)[:, 0, 3]
+
+
+def test_a_drive_that_starts_at_speed_registers_its_first_frames():
+    """The demo loop starts at 9 m/s: the first scan, smeared by its sweep, would stay in the
+    local map and pull the next frames' ICP forward by about 0.27 m, unless it is deskewed again
+    once the second scan gives the first motion."""
+    drive = SimulatedDrive(DriveConfig(trajectory="loop", frames=(0, 300), sensor=Hdl64Config(azimuth_steps=1000)))
+    scans = [drive.scan(f) for f in range(6)]
+    truth = np.stack([s.pose for s in scans])
+    bootstrapped = DeskewingOdometry()
+    with_bootstrap = np.stack([bootstrapped.register_frame(s.points[:, :3], s.point_time).pose for s in scans])
+    plain, without = ScanToMapOdometry(), []
+    for k, s in enumerate(scans):  # deskewed by the last motion, the first scan left as captured
+        without.append(plain.register_frame(deskew(s.points[:, :3], s.point_time, plain.last_delta) if k else s.points[:, :3]).pose)
+    assert np.abs(_forward_errors(with_bootstrap, truth)).max() < 0.02
+    assert np.abs(_forward_errors(np.stack(without), truth)).max() > 0.1  # the failure the bootstrap removes
 
 
 @pytest.fixture(scope="module")

@@ -9,6 +9,8 @@ import numpy as np
 
 from inaf_batch.geometry import se3
 
+from .icp import FrameRegistration, IcpConfig, ScanToMapOdometry
+
 
 def deskew(points: np.ndarray, point_time: np.ndarray, frame_motion: np.ndarray, period_s: float = 0.1) -> np.ndarray:
     """(N, 3) points at their capture times -> the sensor frame at the stamp.
@@ -43,3 +45,47 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     out[:, 1] = a[2] * b[:, 0] - a[0] * b[:, 2]
     out[:, 2] = a[0] * b[:, 1] - a[1] * b[:, 0]
     return out
+
+
+class DeskewingOdometry:
+    """:class:`ScanToMapOdometry` on rolling-sweep scans: each scan is deskewed with the
+    constant-velocity motion before it is registered.
+
+    The first scan has no motion estimate, so it is registered as captured; once the second scan
+    gives the first motion, both are deskewed with it and registered again on a fresh map. Without
+    that, a drive that starts moving leaves its smeared first scan in the local map, and the next
+    frames' ICP inherits the smear (0.27 m of forward error on one frame of the demo loop at 9 m/s).
+    Scans without point times are registered as they are.
+    """
+
+    def __init__(self, config: IcpConfig = IcpConfig()) -> None:
+        self.config = config
+        self.odometry = ScanToMapOdometry(config)
+        self._first_scan: tuple[np.ndarray, np.ndarray] | None = None
+
+    def register_frame(self, points: np.ndarray, point_time: np.ndarray | None = None) -> FrameRegistration:
+        """Register one scan ((N, 3) sensor frame, per-point times in s from its stamp, or None)."""
+        odometry = self.odometry
+        if point_time is None or odometry.frames == 0:
+            if point_time is not None:
+                self._first_scan = (points, point_time)
+            return odometry.register_frame(points)
+        if odometry.frames > 1 or self._first_scan is None:
+            return odometry.register_frame(deskew(points, point_time, odometry.last_delta))
+        first_motion = odometry.register_frame(points).relative
+        self.odometry = ScanToMapOdometry(self.config)
+        self.odometry.threshold = odometry.threshold  # the start's deviation from standing still is a real sample
+        self.odometry.register_frame(deskew(*self._first_scan, first_motion))
+        self.odometry.last_delta = first_motion
+        self._first_scan = None
+        return self.odometry.register_frame(deskew(points, point_time, first_motion))
+
+
+def sweep_motions(poses: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) world poses of consecutive scans -> each scan's motion over its sweep, T_{t-1,t}.
+    The first scan has no predecessor and takes the second's motion (the speed it was moving at)."""
+    motions = np.tile(np.eye(4), (len(poses), 1, 1))
+    if len(poses) > 1:
+        motions[1:] = se3.inverse(poses[:-1]) @ poses[1:]
+        motions[0] = motions[1]
+    return motions

@@ -8,8 +8,8 @@ import pyarrow as pa
 
 from inaf_batch.dag import Stage, StageContext, register
 from inaf_batch.geometry import dual_quaternion
-from inaf_batch.registration.deskew import deskew
-from inaf_batch.registration.icp import FrameRegistration, IcpConfig, ScanToMapOdometry
+from inaf_batch.registration.deskew import DeskewingOdometry
+from inaf_batch.registration.icp import FrameRegistration, IcpConfig
 from inaf_batch.schemas import load_schema
 from inaf_batch.prefetch import prefetch
 from inaf_batch.stages.tables import fixed_column, iter_points
@@ -36,13 +36,10 @@ def _table(frames: list[int], stamps: list[float], results: list[FrameRegistrati
 
 def compute(ctx: StageContext) -> None:
     scans = ctx.inputs["ingest"]
-    odometry = ScanToMapOdometry(ctx.config)
+    odometry = DeskewingOdometry(ctx.config)
     frames, stamps, results = [], [], []
     for frame, stamp, points, point_time in ctx.progress(prefetch(iter_points(scans), depth=2), scans.rows, "icp_qe"):
-        if point_time is not None and frames:
-            # the rolling sweep undone with the constant-velocity estimate of this frame's motion
-            points = deskew(points, point_time, odometry.last_delta)
-        results.append(odometry.register_frame(points))
+        results.append(odometry.register_frame(points, point_time))
         frames.append(frame)
         stamps.append(stamp)
     ctx.output.write_table(_table(frames, stamps, results))
@@ -51,7 +48,7 @@ def compute(ctx: StageContext) -> None:
 STAGE = register(
     Stage(
         name="icp_qe",
-        version=1,
+        version=2,
         inputs=("ingest",),
         config_type=IcpConfig,
         schema="registration",

@@ -16,7 +16,7 @@ import pyarrow as pa
 from inaf_batch.dag import Stage, StageContext, register
 from inaf_batch.prefetch import prefetch
 from inaf_batch.schemas import load_schema
-from inaf_batch.stages.tables import fixed_column, iter_points, poses_column
+from inaf_batch.stages.tables import fixed_column, iter_deskewed_points, poses_column
 
 
 @dataclass(frozen=True)
@@ -86,7 +86,7 @@ def _candidates(ctx: StageContext, database, check, odometry: np.ndarray, travel
     c: LoopsConfig = ctx.config
     scans = ctx.inputs["ingest"]
     rows: list[dict] = []
-    for index, (_, _, points, _) in enumerate(ctx.progress(prefetch(iter_points(scans), depth=2), scans.rows, "loops")):
+    for index, (_, _, points, _) in enumerate(ctx.progress(prefetch(iter_deskewed_points(scans, odometry), depth=2), scans.rows, "loops")):
         kept.append(voxel_down_sample(np.asarray(points[:, :3], dtype=np.float64), 0.5 * c.kept_voxel))
         candidate = database.add(index, points)
         if candidate is None:
@@ -133,7 +133,7 @@ def _table(rows: list[dict]) -> pa.Table:
 STAGE = register(
     Stage(
         name="loops",
-        version=2,
+        version=3,
         inputs=("ingest", "odometry"),
         config_type=LoopsConfig,
         schema="loops",

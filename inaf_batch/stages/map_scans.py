@@ -1,6 +1,6 @@
-"""map_scans: every scan cut to ``max_range`` and thinned to one point per ``voxel`` in its own
-sensor frame. It does not depend on any pose, so a backend re-run places these few points again
-instead of decoding and thinning every full scan."""
+"""map_scans: every scan deskewed by the odometry's motion, cut to ``max_range`` and thinned to one
+point per ``voxel`` in its own sensor frame. It does not depend on the backend's poses, so a backend
+re-run places these few points again instead of decoding and thinning every full scan."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from inaf_batch.dag import Stage, StageContext, register
 from inaf_batch.prefetch import prefetch
 from inaf_batch.sources.base import Scan
 from inaf_batch.stages.ingest import scans_batch
-from inaf_batch.stages.tables import iter_points
+from inaf_batch.stages.tables import iter_deskewed_points, poses_column
 
 
 @dataclass(frozen=True)
@@ -38,10 +38,11 @@ def thin(points: np.ndarray, config: MapScansConfig) -> np.ndarray:
 def compute(ctx: StageContext) -> None:
     c: MapScansConfig = ctx.config
     scans = ctx.inputs["ingest"]
+    odometry = poses_column(ctx.inputs["odometry"].read_table(columns=["pose"]), "pose")
     writer = ctx.output.table(row_group_rows=c.row_group_scans)
     pending: list[Scan] = []
     kept = 0
-    for frame, stamp, points, _ in ctx.progress(prefetch(iter_points(scans, with_intensity=True), depth=2), scans.rows, "map_scans"):
+    for frame, stamp, points, _ in ctx.progress(prefetch(iter_deskewed_points(scans, odometry, with_intensity=True), depth=2), scans.rows, "map_scans"):
         pending.append(Scan(frame, stamp, thin(points, c), None))
         kept += len(pending[-1].points)
         if len(pending) == c.row_group_scans:
@@ -55,8 +56,8 @@ def compute(ctx: StageContext) -> None:
 STAGE = register(
     Stage(
         name="map_scans",
-        version=1,
-        inputs=("ingest",),
+        version=2,
+        inputs=("ingest", "odometry"),
         config_type=MapScansConfig,
         schema="scans",
         compute=compute,

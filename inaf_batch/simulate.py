@@ -80,7 +80,9 @@ def simulate(
     )
     started = time.perf_counter()
     drive = SimulatedDrive(config)
-    scans = drive.scans()
+    # KITTI's scans are motion-compensated and carry no point times; the ROS formats carry the raw
+    # sweep and its per-point times, as a driver publishes them
+    scans = map(drive.motion_compensated, drive.scans()) if fmt == "kitti" else drive.scans()
     if progress is not None:
         scans = progress(scans, len(drive), "simulate")
     out = Path(out)

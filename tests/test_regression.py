@@ -42,7 +42,8 @@ def _simulate(root: Path, sequence: str, frames: tuple[int, int]) -> None:
     trajectory = f"kitti:{sequence}"
     config = DriveConfig(trajectory=trajectory, frames=frames, seed=1, scene=SceneConfig(kind=_default_scene(trajectory), seed=1),
                          sensor=Hdl64Config(azimuth_steps=500))
-    writers.write_kitti(SimulatedDrive(config).scans(), root, sequence, KITTI_TR, overwrite=False)
+    drive = SimulatedDrive(config)
+    writers.write_kitti(map(drive.motion_compensated, drive.scans()), root, sequence, KITTI_TR, overwrite=False)
 
 
 @pytest.fixture(scope="module")

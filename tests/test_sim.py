@@ -252,6 +252,15 @@ def test_static_structure_aligns_once_the_sweep_is_undone(drive07, noise_free07)
     assert 0.2 * sigma < np.median(r) < 0.8 * sigma
 
 
+def test_motion_compensated_scans_align_at_their_stamps(noise_free07):
+    """What a KITTI folder gets: each scan in the LiDAR frame at its stamp, as KITTI odometry's are."""
+    traj = noise_free07.trajectory
+    a, b = (noise_free07.motion_compensated(noise_free07.scan(f)) for f in (103, 104))
+    assert not a.point_time.any()
+    r = _point_to_plane(_world(a, traj, False)[_static(a)], _world(b, traj, False)[_static(b)])
+    assert len(r) > 20_000 and np.percentile(r, 90) < 5e-4
+
+
 def test_sweep_seam_closes_only_when_deskewed(noise_free07):
     """Behind the car the first (tau=-0.05) and last (tau=+0.05) columns meet, 0.1 s apart."""
     traj = noise_free07.trajectory

@@ -78,3 +78,18 @@ class SimulatedDrive:
     def scans(self) -> Iterator[SimScan]:
         for f in self.trajectory.frames:
             yield self.scan(int(f))
+
+    def motion_compensated(self, scan: SimScan) -> SimScan:
+        """``scan`` with every point moved from the LiDAR frame of its capture time into the one at
+        the stamp, by the true motion during the sweep, and its point times zeroed. KITTI
+        odometry's scans come so: its readme says the sweep's egomotion "has been eliminated ... by
+        compensating for the egomotion", so a KITTI folder of raw sweeps would hand every reader a
+        smear that real KITTI does not have."""
+        times, column = np.unique(scan.point_time, return_inverse=True)  # one time per firing column
+        at_stamp = np.linalg.inv(self.trajectory.interpolate(np.array([scan.stamp]))[0])
+        moves = at_stamp[None] @ self.trajectory.interpolate(scan.stamp + times.astype(np.float64))
+        xyz = scan.points[:, :3].astype(np.float64)
+        moved = np.einsum("nij,nj->ni", moves[column, :3, :3], xyz) + moves[column, :3, 3]
+        points = scan.points.copy()
+        points[:, :3] = moved
+        return replace(scan, points=points, point_time=np.zeros_like(scan.point_time))

@@ -22,8 +22,10 @@ timestamps (``t = 0.5 (-atan2(y, x)/pi + 1)``).
 
 **Rolling sweep**: column k is cast from the sensor pose interpolated at ``stamp + tau_k``
 (:meth:`Trajectory.interpolate`), the moving vehicles are where they are at that time, and each
-point is expressed in the LiDAR frame of its own capture time (not motion-compensated, like
-KITTI); ``SimScan.point_time`` keeps ``tau``. To undo the sweep: ``world = T(stamp + tau) @ p``.
+point is expressed in the LiDAR frame of its own capture time (the raw sweep, as a driver
+publishes it); ``SimScan.point_time`` keeps ``tau``. To undo the sweep: ``world = T(stamp + tau) @ p``
+(:meth:`SimulatedDrive.motion_compensated`, which the KITTI writer gets: KITTI odometry's scans
+are motion-compensated).
 
 Returns
 -------

@@ -39,8 +39,8 @@ class PoseGraphConfig:
     """Noise and solver settings; each sigma pair is (rotation rad, translation m)."""
 
     prior_sigma: tuple[float, float] = (1e-6, 1e-6)
-    odometry_sigma: tuple[float, float] = (1e-4, 3e-2)  # used when no per-edge sigmas are given
-    loop_sigma: tuple[float, float] = (5e-3, 5e-2)
+    odometry_sigma: tuple[float, float] = (1e-3, 1e-2)  # used when no per-edge sigmas are given
+    loop_sigma: tuple[float, float] = (2e-3, 3e-2)
     robust: str = "cauchy"  # kernel on loop factors only: "cauchy" | "huber" | "none"
     robust_scale: float = 1.0  # kernel scale, in whitened units (sigmas)
     optimizer: str = "lm"  # "lm" | "isam2"

@@ -18,14 +18,16 @@ from inaf_batch.stages.tables import fixed_column, fixed_values, poses_column
 @dataclass(frozen=True)
 class BackendConfig:
     loop_threshold: float = 0.2  # Scan Context distance below which a verified candidate becomes a loop factor
-    # Per odometry edge. The ratio matters most: ICP's rotations are far better than its translations
-    # (on simulated KITTI 06, under 5e-4 rad against 2 cm a pair), and with a looser rotation the
-    # optimiser explains a translation drift by bending the whole path around the loop.
-    rotation_sigma: float = 1e-4  # rad
-    translation_sigma: float = 3e-2  # m
+    # Per odometry edge. ICP's per-pair errors on simulated KITTI 06 are 0.12 mrad and 6 mm (standard
+    # deviations), but part of its drift is systematic (its pitch drifts 0.2 deg over the 900 frames),
+    # so the rotation sigma is looser than the per-pair noise: that lets the graph bend the path.
+    # Swept on that drive: (1e-3 rad, 1 cm) 0.63x of the odometry's ATE, (1e-4 rad, 3 cm) 0.72x.
+    rotation_sigma: float = 1e-3  # rad
+    translation_sigma: float = 1e-2  # m
     odometry_noise: str = "fixed"  # fixed: the sigmas above | quality: scaled per edge by the ICP's information
-    loop_rotation_sigma: float = 5e-3
-    loop_translation_sigma: float = 5e-2
+    # the verified loops' errors on that drive: median 0.8 mrad and 1.9 cm, at most 1.8 mrad and 4.9 cm
+    loop_rotation_sigma: float = 2e-3
+    loop_translation_sigma: float = 3e-2
     robust: str = "cauchy"  # on loop factors: cauchy | huber | none
     robust_scale: float = 1.0
     optimizer: str = "lm"  # lm | isam2

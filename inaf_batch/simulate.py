@@ -14,6 +14,7 @@ from inaf_batch.errors import InputError
 from inaf_batch.sim import writers
 from inaf_batch.sim.drive import DriveConfig, SimulatedDrive
 from inaf_batch.sim.scene import SCENE_KINDS, SceneConfig
+from inaf_batch.sim.sensor import Hdl64Config
 from inaf_batch.sim.trajectory import KITTI_TR, PRESETS
 from inaf_batch.sources.base import FrameSelection
 
@@ -56,12 +57,14 @@ def simulate(
     sequence: str | None = None,
     overwrite: bool = False,
     progress: Callable[[Iterable[Any], int, str], Iterator[Any]] | None = None,
+    sensor: Hdl64Config | None = None,
 ) -> SimulationResult:
     """Simulate `trajectory` (kitti:NN or a preset) and write it to `out` in `fmt`.
 
     KITTI: `out` is a KITTI root; the sequence is NN for kitti:NN (or `sequence`), so several
     calls into one root add sequences. MCAP / bag1 / bag2: the file (or bag folder) goes into `out`
-    and is named after the trajectory."""
+    and is named after the trajectory. ``sensor`` replaces the HDL-64E's defaults (fewer columns
+    make a faster drive)."""
     check_trajectory(trajectory)
     if fmt not in FORMATS:
         raise InputError("--format", f"'{fmt}' is not one of {', '.join(FORMATS)}")
@@ -77,6 +80,7 @@ def simulate(
         frames=(selection.start or 0, selection.stop),
         seed=seed,
         scene=SceneConfig(kind=scene_kind, seed=seed),
+        sensor=sensor or Hdl64Config(),
     )
     started = time.perf_counter()
     drive = SimulatedDrive(config)

@@ -13,6 +13,7 @@ import pytest
 import inaf_batch
 from inaf_batch.backend.scan_context import ScanContextConfig, descriptor, distance, yaw_from_shift
 from inaf_batch.backend.verify import verify, yaw_matrix
+from inaf_batch.sim.sensor import Hdl64Config
 from inaf_batch.simulate import simulate
 from inaf_batch.sources.kitti import read_bin
 from tests.conftest import REAL_KITTI
@@ -20,8 +21,10 @@ from tests.conftest import REAL_KITTI
 
 @pytest.fixture(scope="module")
 def loop_drive(tmp_path_factory):
-    """The demo's loop as MCAP with per-point times, so that every stage reading scans deskews them."""
-    return simulate("loop", tmp_path_factory.mktemp("loop"), frames="0:300", fmt="mcap", seed=4).input_path
+    """The demo's loop as MCAP with per-point times, so that every stage reading scans deskews them;
+    1,000 columns a turn instead of 2,000, twice as fast and enough for ICP and Scan Context."""
+    return simulate("loop", tmp_path_factory.mktemp("loop"), frames="0:300", fmt="mcap", seed=4,
+                    sensor=Hdl64Config(azimuth_steps=1000)).input_path
 
 
 def test_scan_context_yaw_seeds_the_verification(tmp_path):

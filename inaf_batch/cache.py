@@ -78,7 +78,9 @@ class CacheEntry:
         return load_schema(name, int(version))
 
     def parquet(self) -> pq.ParquetFile:
-        handle = pq.ParquetFile(self.path / TABLE)
+        # pre_buffer off: with it, iter_batches kept every row group it had read buffered, so reading
+        # a 500-scan entry grew to 500 MiB (4.6 GB for 4,541 scans) instead of one row group's 30
+        handle = pq.ParquetFile(self.path / TABLE, pre_buffer=False)
         expected = self.schema.arrow
         if not handle.schema_arrow.remove_metadata().equals(expected.remove_metadata()):
             raise CacheError(f"{self.path / TABLE}: schema does not match {self.schema.tag}")

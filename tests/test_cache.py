@@ -141,3 +141,24 @@ def test_lock_keeps_a_second_writer_waiting(tmp_path):
         waited = time.perf_counter() - started
     holder.wait()
     assert waited > 0.5
+
+
+def test_streaming_an_entry_holds_one_row_group_not_the_whole_table(tmp_path):
+    """A long drive's scans are read a row group at a time: memory must not grow with the table
+    (with Parquet's pre-buffering, 64 row groups of 1 MiB came to 64 MiB held by the end)."""
+    import numpy as np
+
+    from inaf_batch.stages.ingest import scans_batch
+    from inaf_batch.sources.base import Scan
+
+    store = CacheStore(tmp_path)
+    rng = np.random.default_rng(0)
+    with store.writer("ingest", "k1", load_schema("scans")) as writer:
+        table = writer.table(row_group_rows=1)
+        for frame in range(64):  # one 64k-point scan a row group: 1 MiB of x, y, z, intensity
+            table.write(scans_batch([Scan(frame, 0.1 * frame, rng.normal(size=(65536, 4)).astype(np.float32), None)], [None]))
+        entry = writer.commit(seconds=1.0)
+    start, peak = pa.total_allocated_bytes(), 0
+    for batch in entry.iter_batches(columns=["x", "y", "z"], batch_size=1):
+        peak = max(peak, pa.total_allocated_bytes() - start)
+    assert peak < 8 * 2**20, f"{peak / 2**20:.0f} MiB held while streaming"

@@ -67,11 +67,14 @@ def alignment_inputs(entry: CacheEntry, frames: np.ndarray) -> tuple[np.ndarray,
     if not np.array_equal(table.column("frame").to_numpy(), frames):
         raise ConfigError("pipeline", "alignment and icp_qe cover different frames")
     errors = fixed_values(table, "errors", 3).astype(np.float32)
+    pairs = table.column("pairs").combine_chunks()
+    offsets, values = pairs.offsets.to_numpy(), pairs.values.to_numpy(zero_copy_only=False)  # no Python lists: 6,000 floats a scan
+    present = ~np.asarray(pairs.is_null().to_numpy(zero_copy_only=False))
     feedback = []
-    for overlap, pairs in zip(table.column("overlap").to_numpy(), table.column("pairs").to_pylist()):
+    for index, overlap in enumerate(table.column("overlap").to_numpy()):
         c = None
-        if pairs is not None:
-            rows = np.asarray(pairs, dtype=np.float64).reshape(-1, 12)
+        if present[index]:
+            rows = values[offsets[index] : offsets[index + 1]].astype(np.float64).reshape(-1, 12)
             c = Correspondences(rows[:, 0:3], rows[:, 3:6], rows[:, 6:9], rows[:, 9:12], float(overlap))
         feedback.append((float(overlap), c))
     return errors, feedback

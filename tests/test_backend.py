@@ -12,7 +12,7 @@ import pytest
 
 import inaf_batch
 from inaf_batch.backend.scan_context import ScanContextConfig, descriptor, distance, yaw_from_shift
-from inaf_batch.backend.verify import verify, yaw_matrix
+from inaf_batch.backend.verify import verify, verify_from_seeds, yaw_matrix
 from inaf_batch.sim.sensor import Hdl64Config
 from inaf_batch.simulate import simulate
 from inaf_batch.sources.kitti import read_bin
@@ -38,6 +38,20 @@ def test_scan_context_yaw_seeds_the_verification(tmp_path):
     assert result.accepted, result.reason
     recovered = np.degrees(np.arctan2(result.relative[1, 0], result.relative[0, 0]))
     assert abs(recovered - (-60.0)) < 0.5  # the turned scan's points sit rotated back by -60 deg in the original's frame
+
+
+def test_a_loop_the_odometry_drifted_12_m_from_is_still_verified():
+    scan = read_bin(REAL_KITTI / "sequences/00/velodyne/000000.bin")
+    truth = yaw_matrix(np.radians(-30))
+    truth[:3, 3] = [1.5, -0.5, 0.0]  # the revisiting sensor, in the first visit's frame
+    query = scan.copy()
+    query[:, :3] = (scan[:, :3] - truth[:3, 3]) @ truth[:3, :3]  # what it sees
+    drifted = truth[:3, 3] + [12.0, 3.0, 0.0]  # where the odometry puts it
+    from_guess = verify(query, scan, np.radians(-30), translation=drifted)
+    assert not from_guess.accepted  # beyond the ICP's reach
+    result = verify_from_seeds(query, scan, np.radians(-30), drifted)
+    assert result.accepted, result.reason
+    assert np.linalg.norm(result.relative[:3, 3] - truth[:3, 3]) < 0.05
 
 
 def test_loop_is_found_verified_and_closed_and_backend_reruns_alone(loop_drive, tmp_path):

@@ -80,7 +80,7 @@ def compute(ctx: StageContext) -> None:
 
 
 def _candidates(ctx: StageContext, database, check, odometry: np.ndarray, travelled: np.ndarray, kept: SpilledScans) -> list[dict]:
-    from inaf_batch.backend.verify import verify
+    from inaf_batch.backend.verify import verify_from_seeds
     from inaf_batch.registration.voxel_map import voxel_down_sample
 
     c: LoopsConfig = ctx.config
@@ -102,8 +102,8 @@ def _candidates(ctx: StageContext, database, check, odometry: np.ndarray, travel
             row["reason"] = f"odometry puts them {apart:.0f} m apart (allowed {allowed + c.max_separation:.0f} m)"
         elif candidate.distance < c.verify_below:
             # Scan Context gives the match sensor's yaw relative to the query: the query sits at -yaw in the
-            # match's frame; where it sits, the odometry says (its drift is what the loop corrects)
-            result = verify(kept[index], kept[candidate.match], -candidate.yaw, check, translation=guess[:3, 3])
+            # match's frame; where it sits, the odometry says, give or take its drift (what the loop corrects)
+            result = verify_from_seeds(kept[index], kept[candidate.match], -candidate.yaw, guess[:3, 3], check)
             off = float(np.linalg.norm(result.relative[:3, 3] - guess[:3, 3]))
             reason = result.reason or (f"{off:.1f} m from the odometry's guess (allowed {allowed:.1f} m)" if off > allowed else "")
             row.update(fitness=result.fitness, rmse=result.rmse, verified=not reason, reason=reason,
@@ -133,7 +133,7 @@ def _table(rows: list[dict]) -> pa.Table:
 STAGE = register(
     Stage(
         name="loops",
-        version=3,
+        version=4,
         inputs=("ingest", "odometry"),
         config_type=LoopsConfig,
         schema="loops",

@@ -84,8 +84,7 @@ class DeskewingOdometry:
 def sweep_motions(poses: np.ndarray) -> np.ndarray:
     """(N, 4, 4) world poses of consecutive scans -> each scan's motion over its sweep, T_{t-1,t}.
     The first scan has no predecessor and takes the second's motion (the speed it was moving at)."""
-    motions = np.tile(np.eye(4), (len(poses), 1, 1))
-    if len(poses) > 1:
-        motions[1:] = se3.inverse(poses[:-1]) @ poses[1:]
+    motions = se3.relative_poses(poses)
+    if len(motions) > 1:
         motions[0] = motions[1]
     return motions

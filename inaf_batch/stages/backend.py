@@ -74,8 +74,7 @@ def compute(ctx: StageContext) -> None:
         sigmas = quality_sigmas(ctx.inputs["icp_qe"].read_table(columns=["eigenvalues", "inlier_rmse"]), c.rotation_sigma, c.translation_sigma)
     graph = optimize(poses, edges, config, odometry_sigmas=sigmas)
     optimised = graph.poses
-    motions = np.tile(np.eye(4), (len(optimised), 1, 1))
-    motions[1:] = se3.inverse(optimised[:-1]) @ optimised[1:]
+    motions = se3.relative_poses(optimised)
     ctx.output.write_table(pa.table({"frame": trajectory.column("frame"), "stamp": trajectory.column("stamp"),
                                      "pose": fixed_column(optimised, 16), "relative": fixed_column(motions, 16)},
                                     schema=load_schema("trajectory").arrow))

@@ -85,9 +85,7 @@ def parse_sequences(text: str) -> list[str]:
 def lidar_motions(gt_poses: np.ndarray, sensor_to_gt: np.ndarray) -> np.ndarray:
     """Ground-truth motions T_{t-1,t} of the sensor (row 0 identity) from poses in the GT frame."""
     lidar = np.linalg.inv(sensor_to_gt) @ gt_poses @ sensor_to_gt
-    motions = np.tile(np.eye(4), (len(lidar), 1, 1))
-    motions[1:] = se3.inverse(lidar[:-1]) @ lidar[1:]
-    return motions
+    return se3.relative_poses(lidar)
 
 
 def load_drive(root: Path, sequence: str, cache_dir: Path | None, with_images: bool, frames: str | None = None,

@@ -41,9 +41,17 @@ def verify(query: np.ndarray, match: np.ndarray, yaw: float, config: VerifyConfi
            translation: np.ndarray | None = None) -> Verification:
     """Register ``query`` (sensor frame) onto ``match`` (sensor frame) from a rotation by ``yaw``
     (and, when given, the odometry's estimate of the query's position in the match's frame)."""
+    return _register(*_prepare(query, match, config), yaw, translation, config)
+
+
+def _prepare(query: np.ndarray, match: np.ndarray, config: VerifyConfig) -> tuple[np.ndarray, VoxelHashMap]:
+    """The query downsampled and the match's voxel map: what every seed registers with."""
     target = VoxelHashMap(config.voxel_size, max_distance=200.0, max_points_per_voxel=20, num_threads=1)
     target.update(voxel_down_sample(np.asarray(match[:, :3], dtype=np.float64), 0.5 * config.voxel_size), origin=np.zeros(3))
-    source = voxel_down_sample(np.asarray(query[:, :3], dtype=np.float64), config.voxel_size)
+    return voxel_down_sample(np.asarray(query[:, :3], dtype=np.float64), config.voxel_size), target
+
+
+def _register(source: np.ndarray, target: VoxelHashMap, yaw: float, translation: np.ndarray | None, config: VerifyConfig) -> Verification:
     seed = yaw_matrix(yaw)
     if translation is not None:
         seed[:3, 3] = translation
@@ -65,8 +73,9 @@ def verify_from_seeds(query: np.ndarray, match: np.ndarray, yaw: float, guess: n
     simulated KITTI 00 3.7 km long, odometry 10-26 m off at the revisits, the guess alone verified 22
     loops (fitness 0.2-0.35 on the rest); both seeds verify 356, registered to 1.6 cm (median)."""
     guess = np.asarray(guess, dtype=float)
-    on_guess = verify(query, match, yaw, config, translation=guess)
+    prepared = _prepare(query, match, config)
+    on_guess = _register(*prepared, yaw, guess, config)
     if on_guess.accepted or np.linalg.norm(guess) < same_seed:  # the second seed would find the same
         return on_guess
-    on_match = verify(query, match, yaw, config, translation=np.zeros(3))
+    on_match = _register(*prepared, yaw, np.zeros(3), config)
     return max(on_guess, on_match, key=lambda v: v.fitness)

@@ -20,7 +20,7 @@ from typing import Any
 
 from inaf_batch.errors import ConfigError
 
-PIPELINES_DIR = Path(__file__).resolve().parent.parent / "pipelines"
+PIPELINES_DIR = Path(__file__).resolve().parent / "pipelines"  # package data; ./pipelines links here
 
 
 @dataclass(frozen=True)
@@ -58,11 +58,17 @@ def available_pipelines() -> list[str]:
 
 
 def pipeline_path(name_or_path: str) -> Path:
-    """A pipeline by name (``icp``) from ``pipelines/``, or by the path of a TOML file."""
-    candidate = Path(name_or_path)
-    if candidate.suffix == ".toml" or candidate.exists():
-        return candidate
+    """A pipeline by name (``icp``) from the shipped ``pipelines/``, or by path when the argument
+    looks like one (ends in ``.toml`` or holds a ``/``): a folder ``./inaf`` left by an earlier
+    ``--out inaf`` must not shadow the pipeline ``inaf``."""
+    if names_a_file(name_or_path):
+        return Path(name_or_path)
     return PIPELINES_DIR / f"{name_or_path}.toml"
+
+
+def names_a_file(name_or_path: str) -> bool:
+    """Whether a --pipeline argument is a path rather than a shipped pipeline's name."""
+    return name_or_path.endswith(".toml") or "/" in name_or_path or "\\" in name_or_path
 
 
 def load_pipeline(name_or_path: str) -> Pipeline:

@@ -81,7 +81,7 @@ def input_options(command: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--topic", help="PointCloud2 topic of a ROS log (needed when it has several)."),
         click.option("--gt-topic", help="Ground-truth topic of a ROS log: PoseStamped, Odometry or /tf (guessed when unambiguous; 'none' for no ground truth)."),
         click.option("--frames", help="Frames A:B (B exclusive, either side optional), e.g. 0:150."),
-        click.option("--pipeline", default=DEFAULT_PIPELINE, show_default=True, help="Name in pipelines/ (inaf: the paper's method; icp: geometric only, twice as fast) or a path to a pipeline TOML file."),
+        click.option("--pipeline", default=DEFAULT_PIPELINE, show_default=True, help="A shipped pipeline's name (inaf: the paper's method; icp: geometric only, twice as fast) or the path of a pipeline TOML file (ending in .toml or holding a /)."),
         click.option("--cache-dir", type=click.Path(path_type=Path), help="Cache of stage outputs [default: $INAF_CACHE_DIR or ./.inaf-cache]."),
         click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE", help="Override a stage setting, e.g. icp_qe.voxel_size=0.8 (repeatable)."),
     ]
@@ -215,7 +215,7 @@ def cache_gc(cache_dir: Path | None, older_than: float | None, dry_run: bool, ch
 @click.option("--scene", type=click.Choice(["urban", "suburban", "corridor", "highway"]), help="The world around the road [default: highway for kitti:01, corridor for the corridor preset, urban otherwise].")
 @click.option("--seed", type=int, default=0, show_default=True, help="Same seed, same bytes.")
 @click.option("--sequence", help="KITTI sequence number to write (default: NN of kitti:NN, else 00).")
-@click.option("--out", type=click.Path(path_type=Path), required=True, help="KITTI root to add the sequence to, or the folder for the .mcap / .bag / bag folder.")
+@click.option("--out", type=click.Path(path_type=Path), required=True, help="KITTI root to add the sequence to; for mcap and bag1 the file itself when it ends in .mcap / .bag, else the folder the drive's file (or ROS 2 bag folder) goes into.")
 @click.option("--overwrite", is_flag=True, help="Replace that sequence, file or bag folder if it exists.")
 @friendly_errors
 def simulate(trajectory: str, frames: str | None, fmt: str, scene: str | None, seed: int, sequence: str | None, out: Path, overwrite: bool) -> None:
@@ -335,7 +335,7 @@ def ablate(data: Path, sequences: str, out: Path, weights: Path | None, frames: 
 @main.command()
 @click.option("--kitti-root", required=True, type=click.Path(path_type=Path), help="KITTI odometry root with sequences/ and poses/ (e.g. made by `inaf-batch simulate`).")
 @click.option("--sequences", default="00-10", show_default=True, help="Sequences to run: 00-10, 04,06 or 00-02,05.")
-@click.option("--pipeline", default=DEFAULT_PIPELINE, show_default=True, help="Name in pipelines/ (inaf: the paper's method; icp: geometric only, twice as fast) or a path to a pipeline TOML file.")
+@click.option("--pipeline", default=DEFAULT_PIPELINE, show_default=True, help="A shipped pipeline's name (inaf: the paper's method; icp: geometric only, twice as fast) or the path of a pipeline TOML file (ending in .toml or holding a /).")
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="Folder for regression.json, regression.md, plots/ and each sequence's run (NN/).")
 @click.option("--baseline", type=click.Path(path_type=Path), help="Baseline to gate on: a regression.json (or the file --update-baseline writes).")
 @click.option("--tolerance", type=float, default=0.05, show_default=True, help="Relative: t_err_pct, r_err_deg_per_100m or ate_rmse_m above baseline x (1 + tolerance) fails; frames/s is reported, never gated.")

@@ -119,6 +119,16 @@ def test_bad_input_is_one_line_and_exit_2(run_dir, args, message):
     assert len(done.stderr.strip().splitlines()) == 1
 
 
+def test_a_pipeline_name_is_not_shadowed_by_a_folder_of_that_name(run_dir, tmp_path):
+    root, out, cache = run_dir
+    (tmp_path / "icp").mkdir()  # e.g. left by an earlier --out icp
+    done = cli("stages", "--pipeline", "icp", "--input", root, "--sequence", "00", "--cache-dir", cache, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    (tmp_path / "mine.toml").write_text('[pipeline]\nstages = ["ingest", "icp_qe", "odometry"]\n')
+    by_path = cli("stages", "--pipeline", "mine.toml", "--input", root, "--sequence", "00", "--cache-dir", cache, cwd=tmp_path)
+    assert by_path.returncode == 0 and "metrics" not in by_path.stdout, by_path.stderr
+
+
 def test_a_truncated_scan_fails_cleanly_and_keeps_the_cache(run_dir):
     root, out, cache = run_dir
     assert cli("run", "--pipeline", "icp", "--input", root, "--sequence", "00", "--out", out, "--cache-dir", cache, "--until", "ingest").returncode == 0

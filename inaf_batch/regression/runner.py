@@ -13,6 +13,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from inaf_batch.config import names_a_file
 from inaf_batch.errors import InputError
 from inaf_batch.regression import report
 from inaf_batch.regression.executors import Executor
@@ -103,7 +104,7 @@ def check_request(request: RegressionRequest) -> tuple[RegressionRequest, report
     from inaf_batch.cache import default_cache_dir
 
     pipeline = request.pipeline
-    if Path(pipeline).suffix == ".toml" or Path(pipeline).exists():  # a file, not a name (as config.pipeline_path reads it)
+    if names_a_file(pipeline):
         pipeline = str(Path(pipeline).resolve())
     resolved = replace(
         request,

@@ -95,18 +95,24 @@ def simulate(
         seq = sequence or (trajectory.split(":", 1)[1] if trajectory.startswith("kitti:") else "00")
         _write(writers.write_kitti, scans, out, seq, KITTI_TR, overwrite=overwrite)
         return SimulationResult(out, out, seq, len(drive), time.perf_counter() - started)
-    out.mkdir(parents=True, exist_ok=True)
     scans = (dataclasses.replace(scan, stamp=scan.stamp + ROS_EPOCH_S) for scan in scans)
-    if fmt == "mcap":
-        path = out / f"{name}.mcap"
-        _write(writers.write_mcap, scans, path, overwrite=overwrite)
-    elif fmt == "bag1":
-        path = out / f"{name}.bag"
-        _write(writers.write_bag1, scans, path, overwrite=overwrite)
-    else:
-        path = out / name
-        _write(writers.write_bag2, scans, path, overwrite=overwrite)
+    path = log_path(out, fmt, name)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    writer = {"mcap": writers.write_mcap, "bag1": writers.write_bag1, "bag2": writers.write_bag2}[fmt]
+    _write(writer, scans, path, overwrite=overwrite)
     return SimulationResult(path, path, None, len(drive), time.perf_counter() - started)
+
+
+LOG_SUFFIXES = {"mcap": ".mcap", "bag1": ".bag"}
+
+
+def log_path(out: Path, fmt: str, name: str) -> Path:
+    """`--out drive.mcap` is the file itself; any other `--out` is the folder the drive's file
+    (or ROS 2 bag folder) goes into, named after the trajectory."""
+    suffix = LOG_SUFFIXES.get(fmt)
+    if suffix is not None and out.suffix == suffix:
+        return out
+    return out / (name + (suffix or ""))
 
 
 def _write(writer: Callable[..., Any], scans: Iterable[Any], path: Path, *args: Any, overwrite: bool) -> None:

@@ -89,3 +89,11 @@ def test_demo_simulates_writes_mcap_and_reports(tmp_path):
     assert "outputs in" in done.stdout and "ATE RMSE" in done.stdout
     manifest = json.loads((tmp_path / "demo/run/manifest.json").read_text())
     assert manifest["frames"] == 25 and manifest["gt_topic"] == "/ground_truth/pose"
+
+
+@pytest.mark.parametrize("fmt, out", [("mcap", "drive.mcap"), ("bag1", "logs/night.bag")])
+def test_out_naming_the_file_writes_that_file(tmp_path, fmt, out):
+    done = cli("simulate", "--trajectory", "loop", "--frames", "0:2", "--format", fmt, "--out", tmp_path / out)
+    assert done.returncode == 0, done.stderr
+    assert (tmp_path / out).is_file(), sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*"))
+    assert f"--input {tmp_path / out}" in done.stdout

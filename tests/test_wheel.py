@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -20,9 +21,12 @@ REPO = Path(__file__).resolve().parent.parent
 def installed(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The wheel's files unpacked into a folder of their own (what `pip install` puts in
     site-packages), with the dependencies taken from this interpreter."""
+    tree = tmp_path_factory.mktemp("tree") / "inaf-batch"  # a copy: setuptools' build/ would be left in the repository
+    shutil.copytree(REPO, tree, symlinks=True, ignore=shutil.ignore_patterns(
+        ".git", ".venv", "build", "dist", "out", ".inaf-cache", "__pycache__", "*.egg-info", ".pytest_cache", ".hypothesis"))
     built = tmp_path_factory.mktemp("wheel")
     subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", str(REPO), "-w", str(built)],
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", str(tree), "-w", str(built)],
         check=True, capture_output=True, timeout=300,
     )
     (wheel,) = built.glob("inaf_batch-*.whl")
@@ -32,7 +36,7 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return site
 
 
-def _run_installed(site: Path, cwd: Path, *args: str) -> subprocess.CompletedProcess:
+def run_cli_from(site: Path, cwd: Path, *args: str) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONPATH": str(site)}
     code = "import sys, inaf_batch.cli; sys.argv[0] = 'inaf-batch'; inaf_batch.cli.main()"
     return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, cwd=cwd, env=env, timeout=600)
@@ -51,14 +55,14 @@ def test_the_installed_wheel_runs_outside_the_repository(installed, kitti_copy, 
     root = kitti_copy(6)
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
-    where = _run_installed(installed, elsewhere, "--version")
+    where = run_cli_from(installed, elsewhere, "--version")
     probe = subprocess.run(
         [sys.executable, "-c", "import inaf_batch; print(inaf_batch.__file__)"],
         capture_output=True, text=True, cwd=elsewhere, env={**os.environ, "PYTHONPATH": str(installed)}, check=True,
     )
     assert Path(probe.stdout.strip()).is_relative_to(installed), probe.stdout  # not the source tree
     assert where.returncode == 0, where.stderr
-    done = _run_installed(installed, elsewhere, "run", "--pipeline", pipeline, "--input", str(root), "--sequence", "00",
+    done = run_cli_from(installed, elsewhere, "run", "--pipeline", pipeline, "--input", str(root), "--sequence", "00",
                           "--out", "out", "--cache-dir", "cache")
     assert done.returncode == 0, done.stderr
     metrics = json.loads((elsewhere / "out" / "metrics.json").read_text())

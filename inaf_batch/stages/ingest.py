@@ -9,6 +9,7 @@ import numpy as np
 import pyarrow as pa
 
 from inaf_batch.dag import Stage, StageContext, register
+from inaf_batch.geometry.elevation import raise_elevation
 from inaf_batch.schemas import load_schema
 from inaf_batch.sources.base import Scan
 from inaf_batch.prefetch import prefetch
@@ -19,10 +20,15 @@ from inaf_batch.stages.tables import fixed_column, list_column
 class IngestConfig:
     row_group_scans: int = 8  # scans per Parquet row group: what a reader holds at once
     deskew: bool = True  # keep per-point times, so registration undoes the rolling sweep
+    # raise every return's elevation by this much: a vertical-angle calibration error of the
+    # sensor (KISS-ICP applies 0.205 to real KITTI scans; see the README for what it does here)
+    vertical_offset_deg: float = 0.0
 
     def __post_init__(self) -> None:
         if self.row_group_scans < 1:
             raise ValueError("row_group_scans must be at least 1")
+        if not abs(self.vertical_offset_deg) <= 2.0:
+            raise ValueError("vertical_offset_deg must lie within +-2 degrees (a calibration error, not a tilt)")
 
 
 def _points_column(offsets: np.ndarray, values: np.ndarray) -> pa.ListArray:
@@ -79,6 +85,8 @@ def compute(ctx: StageContext) -> None:
     total = len(source.frame_ids)
     for index, scan in enumerate(ctx.progress(prefetch(source.scans(), depth=4), total, "ingest")):
         scan, lost = _finite(scan, ctx.config.deskew)
+        if ctx.config.vertical_offset_deg:
+            scan = Scan(scan.frame, scan.stamp, raise_elevation(scan.points, ctx.config.vertical_offset_deg), scan.point_time)
         dropped += lost
         points += len(scan.points)
         pending.append(scan)

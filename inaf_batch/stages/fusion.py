@@ -27,6 +27,7 @@ class FusionConfig:
     adapt_max_drift: float = 0.5  # how far the gate may move from its trained weights
     adapt_pull: float = 0.01  # cost of reaching max_drift, as a share of the pair's alignment error
     adapt_min_overlap: float = 0.5  # no adaptation on pairs overlapping less
+    adapt_halvings: int = 4  # tries of a smaller step before a pair's adaptation gives up
 
 
 def weights_key(config: FusionConfig) -> str:
@@ -84,7 +85,7 @@ def _adapt_config(config: FusionConfig):  # noqa: ANN202
     from inaf_batch.nn.adapt import AdaptConfig
 
     return AdaptConfig(steps=config.adapt_steps, step=config.adapt_step, max_drift=config.adapt_max_drift,
-                       pull=config.adapt_pull, min_overlap=config.adapt_min_overlap)
+                       pull=config.adapt_pull, min_overlap=config.adapt_min_overlap, halvings=config.adapt_halvings)
 
 
 def _needed(ctx: StageContext, name: str, why: str) -> CacheEntry:

@@ -31,22 +31,28 @@ PC2 = "sensor_msgs/msg/PointCloud2"
 EPOCH = 1_317_384_506  # stamps made absolute (s), as a recorder writes them
 
 
-@pytest.fixture(scope="module")
-def drive():
-    """Four real scans: points, stamps (absolute), per-point time, ring, LiDAR-frame ground truth."""
+def real_drive(frames: int) -> list[DriveScan]:
+    """The first ``frames`` real scans: points, stamps (absolute), per-point time, ring, LiDAR-frame
+    ground truth (KITTI's camera poses through calib's Tr)."""
     tr = read_calib(SEQ / "calib.txt")
-    lines = (REAL_KITTI / "poses" / "00.txt").read_text().splitlines()[:FRAMES]
+    lines = (REAL_KITTI / "poses" / "00.txt").read_text().splitlines()[:frames]
     camera = kitti_lines_to_poses(np.array([[float(v) for v in line.split()] for line in lines]))
     lidar = np.linalg.inv(tr) @ camera @ tr
-    times = [float(t) for t in (SEQ / "times.txt").read_text().split()[:FRAMES]]
+    times = [float(t) for t in (SEQ / "times.txt").read_text().split()[:frames]]
     scans = []
-    for i in range(FRAMES):
+    for i in range(frames):
         points = np.fromfile(SEQ / "velodyne" / f"{i:06d}.bin", dtype=np.float32).reshape(-1, 4)
         pose = lidar[i].copy()
         pose[:3, :3] = orthonormalize(pose[:3, :3])
         point_time, ring = estimate_sweep_channels(points)
         scans.append(DriveScan(i, EPOCH + times[i], points, point_time, ring, pose))
     return scans
+
+
+@pytest.fixture(scope="module")
+def drive():
+    """Four real scans (see ``real_drive``)."""
+    return real_drive(FRAMES)
 
 
 def bins() -> list[np.ndarray]:
@@ -169,10 +175,11 @@ def cloud_msg(stamp: float, frame_id: str, fields: list[tuple[str, int, int]], p
             "is_bigendian": big, "point_step": point_step, "row_step": row_step, "data": data, "is_dense": False}
 
 
-def odometry_msg(stamp: float, pose: np.ndarray) -> dict:
+def odometry_msg(stamp: float, pose: np.ndarray, child: str = "lidar") -> dict:
+    """nav_msgs/Odometry (ROS 2 dict): the pose of ``child`` in 'odom'."""
     sec, nsec = stamp_parts(stamp)
     w, x, y, z = quaternion_from_matrix(pose[:3, :3])
-    return {"header": {"stamp": {"sec": sec, "nanosec": nsec}, "frame_id": "odom"}, "child_frame_id": "lidar",
+    return {"header": {"stamp": {"sec": sec, "nanosec": nsec}, "frame_id": "odom"}, "child_frame_id": child,
             "pose": {"pose": {"position": dict(zip("xyz", map(float, pose[:3, 3]))),
                               "orientation": {"x": float(x), "y": float(y), "z": float(z), "w": float(w)}},
                      "covariance": [0.0] * 36},
@@ -362,7 +369,7 @@ def test_topic_errors_list_the_pointcloud2_topics(tmp_path, drive):
 
 def test_ground_truth_guessing(tmp_path, drive):
     xyzi = [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("intensity", 12, 7)]
-    clouds = [("/points", PC2, cloud_msg(s.stamp, "v", xyzi, 16, len(s.points), 1, 0, s.points.tobytes()), ns(s.stamp)) for s in drive]
+    clouds = [("/points", PC2, cloud_msg(s.stamp, "lidar", xyzi, 16, len(s.points), 1, 0, s.points.tobytes()), ns(s.stamp)) for s in drive]
     odom = [(topic, "nav_msgs/msg/Odometry", odometry_msg(s.stamp, s.pose), ns(s.stamp)) for s in drive for topic in ("/gt", "/wheel_odom")]
     path = tmp_path / "two_odom.mcap"
     write_ros2_mcap(path, clouds + odom)
@@ -381,7 +388,7 @@ def test_ground_truth_guessing(tmp_path, drive):
 
 def test_ground_truth_shorter_than_the_scans(tmp_path, drive):
     xyzi = [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("intensity", 12, 7)]
-    clouds = [("/points", PC2, cloud_msg(s.stamp, "v", xyzi, 16, len(s.points), 1, 0, s.points.tobytes()), ns(s.stamp)) for s in drive]
+    clouds = [("/points", PC2, cloud_msg(s.stamp, "lidar", xyzi, 16, len(s.points), 1, 0, s.points.tobytes()), ns(s.stamp)) for s in drive]
     poses = [("/gt", "nav_msgs/msg/Odometry", odometry_msg(s.stamp, s.pose), ns(s.stamp)) for s in drive[1:3]]
     path = tmp_path / "short_gt.mcap"
     write_ros2_mcap(path, clouds + poses)

@@ -1,29 +1,36 @@
 """Ground truth from ROS messages: ``geometry_msgs/PoseStamped``, ``nav_msgs/Odometry`` or
-``tf2_msgs/TFMessage`` samples, interpolated to the scan stamps.
+``tf2_msgs/TFMessage`` samples, composed through the TF tree (``tf_tree``) into the pose of the
+clouds' own frame and interpolated to the scan stamps.
 
-- Samples. PoseStamped: ``pose`` at ``header.stamp`` in ``header.frame_id``. Odometry:
-  ``pose.pose`` at ``header.stamp`` in ``header.frame_id`` (its ``child_frame_id`` is not
-  checked: the pose is taken as the pose of the cloud's frame). TFMessage: each transform whose
-  ``child_frame_id`` is the cloud's frame (leading '/' ignored), at its own ``header.stamp``, in
-  its ``header.frame_id``; transforms of other frames are skipped. A zero header stamp on every
-  sample of a topic falls back to the log time.
-- The ground truth is the pose of the cloud's frame in the samples' frame (``gt_frame``: the
-  first sample's parent frame, "world" when empty); the sensor -> ground-truth transform is the
-  identity.
+- Samples. PoseStamped: ``pose`` at ``header.stamp`` in ``header.frame_id``; it names no child
+  frame, so it is taken as the pose of the clouds' frame. Odometry: ``pose.pose`` at
+  ``header.stamp`` in ``header.frame_id``, the pose of its ``child_frame_id`` (an empty one: the
+  clouds' frame, as PoseStamped). TFMessage: every transform, ``child_frame_id`` in
+  ``header.frame_id`` at ``header.stamp`` (leading '/' of frame names ignored). A zero header
+  stamp on every sample of a track (a topic's poses, one TF edge) falls back to the log time.
+- ``GroundTruth``: the pose track (of its child frame, in its fixed frame ``frame``) composed
+  with the TF chain from that child to the clouds' frame (the identity when they are the same
+  frame), or, for TF ground truth, the chain alone from the root of the clouds' tree. Every
+  sample of a pose topic must name the same two frames.
 - Samples are sorted by stamp; a repeated stamp keeps its first sample. A quaternion is
   normalised; a zero or non-finite one, or a non-finite position, is an error.
 - Interpolation to a scan stamp between two samples: linear in the translation and SLERP
   (shortest arc) in the rotation; a stamp equal to a sample's takes that sample exactly. There is
-  no extrapolation: scans outside [first, last sample] are an error naming the topic, its span
-  and the frames that do lie inside it (see ``RosSource.gt_poses``)."""
+  no extrapolation: the span is the overlap of the track's and of every /tf edge of the chain;
+  scans outside it are an error naming the topic, the span and the frames that do lie inside it
+  (see ``RosSource.gt_poses``)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from inaf_batch.geometry.dual_quaternion import matrix_from_quaternion
+
+if TYPE_CHECKING:  # tf_tree builds on PoseTrack: imported for the annotation only
+    from inaf_batch.sources.tf_tree import TfChain
 
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 ODOMETRY = "nav_msgs/msg/Odometry"
@@ -54,31 +61,30 @@ class Sample:
     parent: str
     translation: tuple[float, float, float]
     quaternion: tuple[float, float, float, float]  # x, y, z, w
+    child: str = ""  # the frame it is the pose of; "" (PoseStamped): the clouds' frame
 
 
-def _sample(header: object, log_ns: int, position: object, orientation: object) -> Sample:
+def _sample(header: object, log_ns: int, position: object, orientation: object, child: str = "") -> Sample:
     p, q = position, orientation
     return Sample(
         stamp_ns(header), log_ns, strip_frame(header.frame_id),  # type: ignore[attr-defined]
         (float(p.x), float(p.y), float(p.z)),  # type: ignore[attr-defined]
         (float(q.x), float(q.y), float(q.z), float(q.w)),  # type: ignore[attr-defined]
+        strip_frame(child),
     )
 
 
-def samples_from_message(msgtype: str, msg: object, log_ns: int, child_frame: str | None) -> list[Sample]:
-    """The ground-truth samples one message carries (TF: only transforms to ``child_frame``)."""
+def samples_from_message(msgtype: str, msg: object, log_ns: int) -> list[Sample]:
+    """The ground-truth samples one message carries (TF: every transform, each with its child)."""
     if msgtype == POSE_STAMPED:
         return [_sample(msg.header, log_ns, msg.pose.position, msg.pose.orientation)]  # type: ignore[attr-defined]
     if msgtype == ODOMETRY:
         pose = msg.pose.pose  # type: ignore[attr-defined]
-        return [_sample(msg.header, log_ns, pose.position, pose.orientation)]  # type: ignore[attr-defined]
+        return [_sample(msg.header, log_ns, pose.position, pose.orientation, msg.child_frame_id)]  # type: ignore[attr-defined]
     if msgtype in TF_TYPES:
-        if child_frame is None:
-            return []
         return [
-            _sample(t.header, log_ns, t.transform.translation, t.transform.rotation)
+            _sample(t.header, log_ns, t.transform.translation, t.transform.rotation, t.child_frame_id)
             for t in msg.transforms  # type: ignore[attr-defined]
-            if strip_frame(t.child_frame_id) == child_frame
         ]
     raise PoseError(f"{msgtype} is not a ground-truth type ({', '.join(GT_TYPES)})")
 
@@ -92,11 +98,16 @@ class PoseTrack:
     stamps_ns: np.ndarray  # (M,) int64
     translations: np.ndarray  # (M, 3)
     quaternions: np.ndarray  # (M, 4) x, y, z, w, unit
+    child: str = ""  # the frame whose pose it is ("": the clouds' frame)
 
     @classmethod
     def from_samples(cls, topic: str, samples: list[Sample]) -> "PoseTrack":
         if not samples:
             raise PoseError("no ground-truth samples")
+        frames = {(s.parent, s.child) for s in samples}
+        if len(frames) > 1:  # one track mixing frames would be a silently wrong trajectory
+            named = sorted(f"'{parent}' -> '{child}'" for parent, child in frames)
+            raise PoseError(f"samples in {len(frames)} different frame pairs: {', '.join(named[:4])}{', ...' if len(named) > 4 else ''}")
         stamps = np.array([s.stamp_ns for s in samples], dtype=np.int64)
         if not stamps.any():
             stamps = np.array([s.log_ns for s in samples], dtype=np.int64)
@@ -114,7 +125,7 @@ class PoseTrack:
         if bad.any():
             raise PoseError(f"sample at {stamps[bad][0] * 1e-9:.9f} s has a zero or non-finite quaternion")
         frame = samples[0].parent or "world"
-        return cls(topic, frame, stamps, translations, quaternions / norms[:, None])
+        return cls(topic, frame, stamps, translations, quaternions / norms[:, None], samples[0].child)
 
     @property
     def span_ns(self) -> tuple[int, int]:
@@ -142,6 +153,48 @@ class PoseTrack:
         poses[:, :3, :3] = matrix_from_quaternion(q[:, [3, 0, 1, 2]])
         poses[:, :3, 3] = t
         return poses
+
+
+@dataclass(frozen=True)
+class GroundTruth:
+    """The pose of the clouds' frame in the fixed frame ``frame``: a pose track (of its child
+    frame) followed by the TF chain from that child to the clouds' frame; or, for TF ground
+    truth (``track`` None), the chain alone, from the root of the clouds' tree."""
+
+    topic: str
+    frame: str
+    cloud_frame: str
+    chain: TfChain
+    track: PoseTrack | None = None
+
+    @property
+    def label(self) -> str:
+        """The topic, and the /tf edges whose spans bound it with the pose track's."""
+        dynamic = self.chain.dynamic_edges
+        if self.track is None or not dynamic:
+            return self.topic
+        return f"{self.topic} with {', '.join(sorted({e.topic for e in dynamic}))} ('{self.chain.target}' -> '{self.chain.source}')"
+
+    @property
+    def span_ns(self) -> tuple[int, int]:
+        spans = [e.track.span_ns for e in self.chain.dynamic_edges]
+        if self.track is not None:
+            spans.append(self.track.span_ns)
+        if not spans:  # static all the way: any time
+            return int(np.iinfo(np.int64).min), int(np.iinfo(np.int64).max)
+        return max(low for low, _ in spans), min(high for _, high in spans)
+
+    def covers(self, stamps_ns: np.ndarray) -> np.ndarray:
+        low, high = self.span_ns
+        return (stamps_ns >= low) & (stamps_ns <= high)
+
+    def interpolate(self, stamps_ns: np.ndarray) -> np.ndarray:
+        """(N, 4, 4) poses of the clouds' frame at ``stamps_ns`` (all within the span)."""
+        stamps_ns = np.asarray(stamps_ns, dtype=np.int64)
+        if not self.covers(stamps_ns).all():
+            raise PoseError("a stamp outside the ground truth's span")
+        to_cloud = self.chain.poses_at(stamps_ns)
+        return to_cloud if self.track is None else self.track.interpolate(stamps_ns) @ to_cloud
 
 
 def _slerp(q0: np.ndarray, q1: np.ndarray, f: np.ndarray) -> np.ndarray:

@@ -19,15 +19,25 @@ Rules:
 - Stamps: each cloud's header stamp; when every cloud's header stamp is zero, the log time. A
   log where only some are zero is an error. Frames are numbered 0..N-1 in stamp order (ties in log
   order); ``frames`` selects among them as in ``KittiSource``.
-- Ground truth (see ``ground_truth``): ``gt_topic`` names a PoseStamped, Odometry or TFMessage
-  topic; "" or "none" means no ground truth. Unnamed, it is guessed: the one PoseStamped or
-  Odometry topic; when there is none, the one TFMessage topic (``/tf_static`` aside) carrying
-  transforms to the cloud's frame; no candidate -> no ground truth; several -> an error listing
-  them. The ground truth is the pose of the cloud's frame: ``sensor_to_gt`` is the identity and
-  ``gt_frame`` the samples' parent frame ("world" when empty). It is interpolated to the scan
-  stamps (linear + SLERP); a selected scan outside the ground truth's time span is an error that
-  names the topic, the span and the ``--frames`` range that lies inside it (nothing is dropped
-  or extrapolated behind the user's back).
+- Ground truth (see ``ground_truth`` and ``tf_tree``): ``gt_topic`` names a PoseStamped,
+  Odometry or TFMessage topic; "" or "none" means no ground truth. Unnamed, it is guessed: the
+  one PoseStamped or Odometry topic; when there is none, the one TFMessage topic (a topic whose
+  name holds "tf_static" is static, never a candidate) whose tree, with the static topics,
+  reaches the cloud's frame through at least one of its time-stamped transforms; no candidate ->
+  no ground truth; several -> an error listing them. The ground truth is always the pose of the
+  cloud's own frame (the first cloud's ``header.frame_id``), so ``sensor_to_gt`` is the identity:
+  - PoseStamped: its pose, taken as the cloud frame's (it names no child frame), in its
+    ``header.frame_id``;
+  - Odometry: the pose of its ``child_frame_id`` in its ``header.frame_id``, composed with the TF
+    chain from that child to the cloud's frame over every TF topic of the log (``/tf`` and
+    ``/tf_static``: the LiDAR's extrinsic); an empty or equal child needs no chain; a child the
+    tree does not connect to the cloud's frame is an error naming both frames;
+  - a TF topic: the pose of the cloud's frame in the root of its tree (``odom``, ``map``, ...)
+    through that topic and the static topics.
+  ``gt_frame`` is that fixed frame ("world" when empty). It is interpolated to the scan stamps
+  (linear + SLERP, each /tf edge of a chain too); a selected scan outside the ground truth's time
+  span is an error that names the topic, the span and the ``--frames`` range that lies inside it
+  (nothing is dropped or extrapolated behind the user's back).
 - Streaming: the first pass (``stamps``, ``gt_poses``, ``validate``) reads every message of the
   cloud and ground-truth topics but decodes no points (each cloud's layout and size are checked,
   so a malformed cloud fails ``validate()``); ``scans()`` reads the log again and decodes one
@@ -53,19 +63,29 @@ import numpy as np
 
 from inaf_batch.errors import InafError, InputError
 from inaf_batch.sources.base import FrameSelection, Scan
-from inaf_batch.sources.ground_truth import GT_TYPES, POSE_TYPES, TF_TYPES, PoseError, PoseTrack, Sample, samples_from_message, stamp_ns, strip_frame
+from inaf_batch.sources.ground_truth import (GT_TYPES, ODOMETRY, POSE_TYPES, TF_TYPES, GroundTruth, PoseError, PoseTrack, Sample,
+                                             samples_from_message, stamp_ns, strip_frame)
 from inaf_batch.prefetch import prefetch
 from inaf_batch.sources.mcap_heads import CloudHead, HeadError, chunk_messages, chunks_in_time_order, iter_heads, parse_cloud_head, read_chunk
 from inaf_batch.sources.pointcloud2 import CloudError, check, decode
+from inaf_batch.sources.tf_tree import NotConnected, TfChain, TfError, TfTree
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 SUPPORTED_ENCODINGS = ("cdr", "ros1")
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 BAG1_MAGIC = b"#ROSBAG V2.0\n"
 NO_GT = ("", "none")
+# Part of every fingerprint: a cache entry ingested under older ground-truth rules (Odometry's
+# child_frame_id and the TF tree ignored) must not be reused.
+GT_RULES = "tf-tree-1"
 
 # tf2_msgs/TFMessage is not in rosbags' ROS 1 Noetic store; this is its ROS 1 definition.
 _TF_MESSAGE_ROS1 = "geometry_msgs/TransformStamped[] transforms\n"
+
+
+def is_static_tf(topic: str) -> bool:
+    """/tf_static (and namespaced ones, /robot/tf_static): time-invariant transforms."""
+    return "tf_static" in topic
 
 
 def normalise_msgtype(name: str) -> str:
@@ -405,7 +425,7 @@ class _Index:
     rank: np.ndarray  # (N,) frame number of the k-th cloud in log order
     stamp_source: str  # "header" or "log time"
     frame_id: str
-    track: PoseTrack | None
+    gt: GroundTruth | None
     gt_topic: str | None
 
 
@@ -427,8 +447,9 @@ def _ranges(frames: Sequence[int]) -> str:
 @dataclass
 class _TopicChoice:
     cloud: str
-    gt: str | None  # a named or guessed pose topic, or None (guess among TF topics, or none)
-    tf_candidates: list[str] = field(default_factory=list)
+    gt: str | None  # a named topic, a guessed pose topic, or None (guess among tf_candidates, or none)
+    tf_candidates: list[str] = field(default_factory=list)  # the dynamic TF topics, when guessing
+    tree_topics: list[str] = field(default_factory=list)  # the TF topics read into the TF tree
 
 
 class RosSource:
@@ -491,6 +512,8 @@ class RosSource:
             raise InputError(log.path, f"topic {name} has no messages")
 
         gt_candidates = [n for n, t in topics.items() if t.msgtype in GT_TYPES and t.count != 0]
+        tf_topics = [n for n in gt_candidates if topics[n].msgtype in TF_TYPES and topics[n].encoding in SUPPORTED_ENCODINGS]
+        statics = [n for n in tf_topics if is_static_tf(n)]
         if gt_topic is not None:
             if gt_topic.strip().lower() in NO_GT:
                 return _TopicChoice(name, None)
@@ -500,15 +523,17 @@ class RosSource:
                 raise InputError(log.path, f"{what}, not a ground-truth topic ({', '.join(GT_TYPES)}; candidates: {self._describe(gt_candidates)})")
             if topics[gt].encoding not in SUPPORTED_ENCODINGS:
                 raise InputError(log.path, f"topic {gt}: unknown message encoding '{topics[gt].encoding}'")
-            return _TopicChoice(name, gt, [gt] if topics[gt].msgtype in TF_TYPES else [])
+            if topics[gt].msgtype in TF_TYPES:
+                return _TopicChoice(name, gt, tree_topics=list(dict.fromkeys([gt, *statics])))
+            return _TopicChoice(name, gt, tree_topics=tf_topics if topics[gt].msgtype == ODOMETRY else [])
         poses = [n for n in gt_candidates if topics[n].msgtype in POSE_TYPES and topics[n].encoding in SUPPORTED_ENCODINGS]
         if len(poses) > 1:
             raise InputError(log.path, f"several ground-truth topics: {self._describe(poses)}; choose one with --gt-topic (or --gt-topic none)")
         self.gt_guessed = True
         if poses:
-            return _TopicChoice(name, poses[0])
-        tfs = [n for n in gt_candidates if topics[n].msgtype in TF_TYPES and "tf_static" not in n and topics[n].encoding in SUPPORTED_ENCODINGS]
-        return _TopicChoice(name, None, tfs)
+            return _TopicChoice(name, poses[0], tree_topics=tf_topics if topics[poses[0]].msgtype == ODOMETRY else [])
+        dynamic = [n for n in tf_topics if not is_static_tf(n)]
+        return _TopicChoice(name, None, dynamic, tf_topics if dynamic else [])
 
     @property
     def topic(self) -> str:
@@ -524,17 +549,6 @@ class RosSource:
         with _rephrased(raw.file, f"{raw.topic} message {k}: cannot be decoded"):
             return raw.deserialize()
 
-    def _first_frame_id(self) -> str:
-        messages = self.log.messages([self.topic])
-        try:  # deserialised before the reader closes (rosbags' typestore goes with it)
-            raw = next(messages, None)
-            if raw is None:
-                raise InputError(self.log.path, f"topic {self.topic} has no messages")
-            header = self._deserialize(raw, 0).header
-        finally:
-            messages.close()
-        return strip_frame(header.frame_id)
-
     @contextmanager
     def _index_messages(self, topics: list[str]) -> Iterator[Iterator[RawMessage]]:
         """The index pass's messages: an indexed MCAP's clouds as heads only, else all whole."""
@@ -548,11 +562,10 @@ class RosSource:
     @cached_property
     def _index(self) -> _Index:
         cloud, choice, topics = self.topic, self._choice, self.log.topics
-        gt_topics = [choice.gt] if choice.gt is not None else list(choice.tf_candidates)
-        child = self._first_frame_id() if any(topics[t].msgtype in TF_TYPES for t in gt_topics) else None
+        gt_topics = list(dict.fromkeys([*([choice.gt] if choice.gt is not None else []), *choice.tree_topics]))
         stamps: list[int] = []
         logs: list[int] = []
-        frame_id = child
+        frame_id: str | None = None  # the first cloud's (log order)
         samples: dict[str, list[Sample]] = {t: [] for t in gt_topics}
         counts: Counter[str] = Counter()
         with self._index_messages([cloud, *gt_topics]) as messages:
@@ -572,7 +585,7 @@ class RosSource:
                 else:
                     msg = self._deserialize(raw, k)
                     try:
-                        samples[raw.topic].extend(samples_from_message(topics[raw.topic].msgtype or "", msg, raw.log_ns, child))
+                        samples[raw.topic].extend(samples_from_message(topics[raw.topic].msgtype or "", msg, raw.log_ns))
                     except (AttributeError, TypeError, ValueError) as err:
                         raise InputError(raw.file, f"{raw.topic} message {k}: not a usable pose ({_one_line(err)})") from None
         if not stamps:
@@ -591,24 +604,97 @@ class RosSource:
         rank = np.empty(len(order), dtype=np.int64)
         rank[order] = np.arange(len(order))
 
-        track, gt_topic = None, None
-        if choice.gt is not None:
-            gt_topic = choice.gt
-            if not samples[gt_topic]:
-                what = f"no transform to the clouds' frame '{child}'" if topics[gt_topic].msgtype in TF_TYPES else "no messages"
-                raise InputError(self.log.path, f"ground-truth topic {gt_topic} has {what}")
-        else:
-            found = [t for t in choice.tf_candidates if samples[t]]
-            if len(found) > 1:
-                raise InputError(self.log.path, f"several ground-truth topics carry transforms to '{child}': {', '.join(found)}; "
-                                                "choose one with --gt-topic (or --gt-topic none)")
-            gt_topic = found[0] if found else None
-        if gt_topic is not None:
-            try:
-                track = PoseTrack.from_samples(gt_topic, samples[gt_topic])
-            except PoseError as err:
-                raise InputError(self.log.path, f"ground-truth topic {gt_topic}: {err}") from None
-        return _Index(all_stamps[order], rank, source, frame_id or "", track, gt_topic)
+        gt = self._ground_truth(samples, frame_id or "")
+        return _Index(all_stamps[order], rank, source, frame_id or "", gt, None if gt is None else gt.topic)
+
+    # -- ground truth: the pose of the clouds' frame --
+
+    def _ground_truth(self, samples: dict[str, list[Sample]], cloud_frame: str) -> GroundTruth | None:
+        choice, topics = self._choice, self.log.topics
+        if choice.gt is None:
+            return self._guessed_tf_ground_truth(samples, cloud_frame)
+        if topics[choice.gt].msgtype in TF_TYPES:
+            tree = self._tf_tree(choice.tree_topics, samples)
+            gt = self._tf_ground_truth(choice.gt, tree, cloud_frame)
+            if gt is None:
+                raise InputError(self.log.path, f"ground-truth topic {choice.gt} has no transform to the clouds' frame '{cloud_frame}' "
+                                                f"({self._no_motion(tree, cloud_frame)})")
+            return gt
+        if not samples[choice.gt]:
+            raise InputError(self.log.path, f"ground-truth topic {choice.gt} has no messages")
+        return self._pose_ground_truth(choice.gt, samples, cloud_frame)
+
+    def _tf_tree(self, names: Sequence[str], samples: dict[str, list[Sample]]) -> TfTree:
+        tree = TfTree()
+        for name in names:
+            static = is_static_tf(name)
+            for sample in samples[name]:
+                tree.add_sample(name, sample, static)
+        return tree
+
+    def _tf_ground_truth(self, topic: str, tree: TfTree, cloud_frame: str) -> GroundTruth | None:
+        """The clouds' frame in its tree's root; None when no time-stamped edge moves it there."""
+        try:
+            path = tree.path_to_root(cloud_frame)
+        except TfError as err:
+            raise InputError(self.log.path, f"ground-truth topic {topic}: {err}") from None
+        if all(edge.static for edge in path):
+            return None
+        root = path[-1].parent
+        return GroundTruth(topic, root or "world", cloud_frame, TfChain(root, cloud_frame, path))
+
+    def _guessed_tf_ground_truth(self, samples: dict[str, list[Sample]], cloud_frame: str) -> GroundTruth | None:
+        """The one TF topic that moves the clouds' frame. A log whose /tf moves other frames only
+        is an error, not a silent run without metrics: the extrinsic is likely missing."""
+        statics = [t for t in self._choice.tree_topics if is_static_tf(t)]
+        present = [t for t in self._choice.tf_candidates if samples[t]]
+        found = [gt for gt in (self._tf_ground_truth(t, self._tf_tree([t, *statics], samples), cloud_frame) for t in present)
+                 if gt is not None]
+        if len(found) > 1:
+            raise InputError(self.log.path, f"several ground-truth topics carry transforms to '{cloud_frame}': "
+                                            f"{', '.join(gt.topic for gt in found)}; choose one with --gt-topic (or --gt-topic none)")
+        if present and not found:
+            tree = self._tf_tree(self._choice.tree_topics, samples)
+            raise InputError(self.log.path, f"{', '.join(present)} {'does' if len(present) == 1 else 'do'} not move the clouds' frame '{cloud_frame}' "
+                                            f"({self._no_motion(tree, cloud_frame)}); name the ground truth with --gt-topic, "
+                                            "or run with --gt-topic none")
+        return found[0] if found else None
+
+    def _pose_ground_truth(self, topic: str, samples: dict[str, list[Sample]], cloud_frame: str) -> GroundTruth:
+        """PoseStamped or Odometry: the track of its child frame, then the TF chain to the clouds'."""
+        try:
+            track = PoseTrack.from_samples(topic, samples[topic])
+        except PoseError as err:
+            raise InputError(self.log.path, f"ground-truth topic {topic}: {err}") from None
+        child = track.child or cloud_frame  # PoseStamped names no child: the clouds' frame
+        if child == cloud_frame:
+            return GroundTruth(topic, track.frame, cloud_frame, TfChain.identity(cloud_frame), track)
+        tree = self._tf_tree(self._choice.tree_topics, samples)
+        try:
+            chain = tree.chain(child, cloud_frame)
+        except NotConnected:
+            raise InputError(self.log.path, f"ground truth {topic} is the pose of '{child}' (in '{track.frame}'), the clouds are in "
+                                            f"'{cloud_frame}', and no TF chain connects '{child}' to '{cloud_frame}' ({self._tf_listing(tree)}); "
+                                            "log the extrinsic on /tf_static, or run with --gt-topic none") from None
+        except TfError as err:
+            raise InputError(self.log.path, f"ground truth {topic}: the TF chain from '{child}' to the clouds' frame '{cloud_frame}': {err}") from None
+        return GroundTruth(topic, track.frame, cloud_frame, chain, track)
+
+    def _tf_listing(self, tree: TfTree) -> str:
+        if not self._choice.tree_topics:
+            return "the log has no /tf or /tf_static"
+        frames = tree.frames
+        named = ", ".join(frames[:8]) + (f", ... ({len(frames)} frames)" if len(frames) > 8 else "")
+        return f"frames on {', '.join(self._choice.tree_topics)}: {named or 'none'}"
+
+    def _no_motion(self, tree: TfTree, cloud_frame: str) -> str:
+        """Why the TF tree gives the clouds' frame no motion, for an error message."""
+        try:
+            if tree.parent_edge(cloud_frame) is None:
+                return f"'{cloud_frame}' is not a child frame there; {self._tf_listing(tree)}"
+            return f"it reaches its root '{tree.root(cloud_frame)}' through static transforms only"
+        except TfError as err:
+            return str(err)
 
     # -- the Source interface --
 
@@ -649,25 +735,25 @@ class RosSource:
 
     @property
     def gt_frame(self) -> str:
-        track = self._index.track
-        return "world" if track is None else track.frame
+        gt = self._index.gt
+        return "world" if gt is None else gt.frame
 
     @cached_property
     def gt_poses(self) -> np.ndarray | None:
-        track = self._index.track
-        if track is None:
+        gt = self._index.gt
+        if gt is None:
             return None
         stamps = self.stamps_ns
-        inside = track.covers(stamps)
+        inside = gt.covers(stamps)
         if not inside.all():
-            low, high = track.span_ns
+            low, high = gt.span_ns
             outside = [int(f) for f in self.frame_ids[~inside]]
-            everywhere = np.flatnonzero(track.covers(self._index.stamps_ns))
+            everywhere = np.flatnonzero(gt.covers(self._index.stamps_ns))
             hint = (f"frames {everywhere[0]}:{everywhere[-1] + 1} lie inside it (--frames {everywhere[0]}:{everywhere[-1] + 1})"
                     if everywhere.size else "no scan lies inside it")
-            raise InputError(self.log.path, f"ground truth {track.topic} spans {low / 1e9:.6f}..{high / 1e9:.6f} s but "
+            raise InputError(self.log.path, f"ground truth {gt.label} spans {low / 1e9:.6f}..{high / 1e9:.6f} s but "
                                             f"{len(outside)} selected scans lie outside it (frames {_ranges(outside)}); {hint}")
-        return track.interpolate(stamps)
+        return gt.interpolate(stamps)
 
     def validate(self) -> None:
         """One pass over the log now (stamps, cloud layouts, ground truth), so a bad message fails
@@ -676,8 +762,8 @@ class RosSource:
 
     def fingerprint(self) -> str:
         """Names, sizes and modification times of the log's files, the topic, the ground-truth
-        request and the selection."""
-        digest = hashlib.sha256(f"{self.format}|{self.topic}|{self.gt_request}|{self.selection}".encode())
+        request and rules, and the selection."""
+        digest = hashlib.sha256(f"{self.format}|{self.topic}|{self.gt_request}|{GT_RULES}|{self.selection}".encode())
         for path in self.log.files:
             if path.is_file():
                 stat = path.stat()

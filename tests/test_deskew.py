@@ -1,6 +1,7 @@
-"""Undoing the rolling sweep: exact against per-point SE(3) exponentials; a drive that starts at
-speed registers its first frames as well as the rest; and on a simulated MCAP drive with per-point
-times, deskewing (the default) lowers the error in a fast turn."""
+"""Undoing the rolling sweep: exact against per-point SE(3) exponentials of the velocity; a drive
+that starts at speed registers its first frames as well as the rest; and on a simulated MCAP drive
+with per-point times, deskewing (the default) lowers the error in a fast turn. Other scan rates and
+dropped frames: test_deskew_timing.py."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import pytest
 
 import inaf_batch
 from inaf_batch.geometry import se3
-from inaf_batch.registration.deskew import DeskewingOdometry, deskew, sweep_motions
+from inaf_batch.registration.deskew import DeskewingOdometry, constant_velocity, deskew, sweep_motions
 from inaf_batch.registration.icp import ScanToMapOdometry
 from inaf_batch.sim.drive import DriveConfig, SimulatedDrive
 from inaf_batch.sim.sensor import Hdl64Config
@@ -22,21 +23,34 @@ def test_deskew_is_the_interpolated_pose_of_each_point():
     rng = np.random.default_rng(0)
     points = rng.normal(scale=20.0, size=(500, 3))
     times = rng.uniform(-0.05, 0.05, size=500)
-    motion = se3.se3_exp(np.array([0.02, -0.01, 0.08, 1.2, 0.1, -0.05]))
-    out = deskew(points, times, motion)
+    velocity = np.array([0.2, -0.1, 0.8, 12.0, 1.0, -0.5])  # rad/s, m/s
+    out = deskew(points, times, velocity)
     for i in range(0, 500, 25):
-        pose = se3.se3_exp(times[i] / 0.1 * se3.se3_log(motion))
+        pose = se3.se3_exp(times[i] * velocity)
         assert np.allclose(out[i], pose[:3, :3] @ points[i] + pose[:3, 3], atol=1e-12)
-    assert np.allclose(deskew(points, times, np.eye(4)), points)
-    assert np.allclose(deskew(points, np.zeros(500), motion), points)
+    assert np.allclose(deskew(points, times, np.zeros(6)), points)
+    assert np.allclose(deskew(points, np.zeros(500), velocity), points)
+
+
+def test_the_velocity_is_the_motion_over_the_time_between_the_stamps():
+    motion = se3.se3_exp(np.array([0.02, -0.01, 0.08, 1.2, 0.1, -0.05]))
+    times = np.linspace(-0.05, 0.05, 11)
+    assert np.allclose(constant_velocity(motion, 0.2, times), se3.se3_log(motion) / 0.2)  # a dropped frame
+    # no usable interval (no stamps, or one that does not increase): the sweep's own span stands in
+    assert np.allclose(constant_velocity(motion, None, times), se3.se3_log(motion) / 0.1)
+    assert np.allclose(constant_velocity(motion, 0.0, 0.5 * times), se3.se3_log(motion) / 0.05)
+    assert np.array_equal(constant_velocity(motion, None, np.zeros(5)), np.zeros(6))
 
 
 def test_sweep_motions_give_the_first_scan_the_second_ones_motion():
     poses = np.stack([se3.se3_exp(np.array([0, 0, 0.01 * k, 0.9 * k, 0, 0])) for k in range(4)])
-    motions = sweep_motions(poses)
+    stamps = np.array([0.0, 0.05, 0.15, 0.2])  # 20 Hz with a dropped frame
+    motions, intervals = sweep_motions(poses, stamps)
     assert np.allclose(motions[1:], se3.inverse(poses[:-1]) @ poses[1:])
     assert np.allclose(motions[0], motions[1])
-    assert np.allclose(sweep_motions(poses[:1]), np.eye(4))
+    assert np.allclose(intervals, [0.05, 0.05, 0.1, 0.05])
+    single, interval = sweep_motions(poses[:1], stamps[:1])
+    assert np.allclose(single, np.eye(4)) and np.isnan(interval).all()
 
 
 def _forward_errors(poses: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -53,10 +67,11 @@ def test_a_drive_that_starts_at_speed_registers_its_first_frames():
     scans = [drive.scan(f) for f in range(6)]
     truth = np.stack([s.pose for s in scans])
     bootstrapped = DeskewingOdometry()
-    with_bootstrap = np.stack([bootstrapped.register_frame(s.points[:, :3], s.point_time).pose for s in scans])
+    with_bootstrap = np.stack([bootstrapped.register_frame(s.points[:, :3], s.point_time, s.stamp).pose for s in scans])
     plain, without = ScanToMapOdometry(), []
     for k, s in enumerate(scans):  # deskewed by the last motion, the first scan left as captured
-        without.append(plain.register_frame(deskew(s.points[:, :3], s.point_time, plain.last_delta) if k else s.points[:, :3]).pose)
+        velocity = constant_velocity(plain.last_delta, plain.last_dt, s.point_time)
+        without.append(plain.register_frame(deskew(s.points[:, :3], s.point_time, velocity) if k else s.points[:, :3], s.stamp).pose)
     assert np.abs(_forward_errors(with_bootstrap, truth)).max() < 0.02
     assert np.abs(_forward_errors(np.stack(without), truth)).max() > 0.1  # the failure the bootstrap removes
 

@@ -1,7 +1,9 @@
-"""Undoing the rolling sweep: a LiDAR turn takes 0.1 s while the vehicle moves, so each point is in
-the sensor frame of its own capture time. Given the motion over one frame (the constant-velocity
-estimate) and each point's time relative to the scan's stamp, move every point into the sensor
-frame at the stamp."""
+"""Undoing the rolling sweep: a LiDAR turn takes a while (0.1 s at 10 Hz, 0.05 s at 20 Hz) while
+the vehicle moves, so each point is in the sensor frame of its own capture time. Given the sensor's
+velocity (the constant-velocity estimate: the last motion over the time it took, from the scan
+stamps) and each point's time relative to the scan's stamp, move every point into the sensor frame
+at the stamp. Nothing assumes a rate: a 20 Hz sensor, or a dropped frame (two scans 0.2 s apart at
+10 Hz), gets the motion its own stamps and point times say."""
 
 from __future__ import annotations
 
@@ -12,19 +14,18 @@ from inaf_batch.geometry import se3
 from .icp import FrameRegistration, IcpConfig, ScanToMapOdometry
 
 
-def deskew(points: np.ndarray, point_time: np.ndarray, frame_motion: np.ndarray, period_s: float = 0.1) -> np.ndarray:
+def deskew(points: np.ndarray, point_time: np.ndarray, velocity: np.ndarray) -> np.ndarray:
     """(N, 3) points at their capture times -> the sensor frame at the stamp.
 
-    frame_motion is T_{t-1,t}, the sensor's motion over one period. A point taken tau seconds after
-    the stamp was seen from exp(s xi) with s = tau / period and xi = log(frame_motion). All those
-    poses share one rotation axis, so exp(s xi) has a closed form per point: Rodrigues' rotation
-    by s*theta, and the translation s v + a(s) (w x v) + b(s) (w x (w x v)). Exact, no loops."""
+    velocity is the twist xi = (omega, v), rad/s and m/s, of :func:`constant_velocity`. A point taken
+    tau seconds after the stamp (before it where tau < 0) was seen from exp(tau xi). All those
+    poses share one rotation axis, so exp(tau xi) has a closed form per point: Rodrigues' rotation
+    by tau*theta, and the translation tau v + a(tau) (w x v) + b(tau) (w x (w x v)). Exact, no loops."""
     xyz = np.asarray(points[:, :3], dtype=np.float64)
     if len(xyz) == 0:
         return xyz
-    xi = se3.se3_log(frame_motion)
-    omega, v = xi[:3], xi[3:]
-    s = (np.asarray(point_time, dtype=np.float64) / period_s)[:, None]
+    omega, v = velocity[:3], velocity[3:]
+    s = np.asarray(point_time, dtype=np.float64)[:, None]
     theta = float(np.linalg.norm(omega))
     if theta < 1e-9:
         return xyz + s * v
@@ -38,6 +39,15 @@ def deskew(points: np.ndarray, point_time: np.ndarray, frame_motion: np.ndarray,
     return rotated + translation
 
 
+def constant_velocity(motion: np.ndarray, dt: float | None, point_time: np.ndarray) -> np.ndarray:
+    """The twist (rad/s, m/s) of a sensor that moved by ``motion`` (T_{t-1,t}) in the ``dt`` s
+    between two scans' stamps. Without a usable ``dt`` (no stamps, or stamps that do not increase)
+    the span of the scan's own point times stands in: a spinning LiDAR sweeps back to back."""
+    if dt is None or not dt > 0:
+        dt = float(np.ptp(point_time)) if len(point_time) else 0.0
+    return se3.se3_log(motion) / dt if dt > 0 else np.zeros(6)
+
+
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a x b_i for one vector a and (N, 3) b, column by column (faster than np.cross here)."""
     out = np.empty_like(b)
@@ -49,7 +59,7 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 class DeskewingOdometry:
     """:class:`ScanToMapOdometry` on rolling-sweep scans: each scan is deskewed with the
-    constant-velocity motion before it is registered.
+    constant velocity (the last motion over the time between its two stamps) before it is registered.
 
     The first scan has no motion estimate, so it is registered as captured; once the second scan
     gives the first motion, both are deskewed with it and registered again on a fresh map. Without
@@ -61,30 +71,38 @@ class DeskewingOdometry:
     def __init__(self, config: IcpConfig = IcpConfig()) -> None:
         self.config = config
         self.odometry = ScanToMapOdometry(config)
-        self._first_scan: tuple[np.ndarray, np.ndarray] | None = None
+        self._first_scan: tuple[np.ndarray, np.ndarray, float | None] | None = None
 
-    def register_frame(self, points: np.ndarray, point_time: np.ndarray | None = None) -> FrameRegistration:
-        """Register one scan ((N, 3) sensor frame, per-point times in s from its stamp, or None)."""
+    def register_frame(self, points: np.ndarray, point_time: np.ndarray | None = None, stamp: float | None = None) -> FrameRegistration:
+        """Register one scan ((N, 3) sensor frame, per-point times in s from its stamp or None, the
+        stamp in s: the time between stamps turns the last motion into a velocity)."""
         odometry = self.odometry
         if point_time is None or odometry.frames == 0:
             if point_time is not None:
-                self._first_scan = (points, point_time)
-            return odometry.register_frame(points)
+                self._first_scan = (points, point_time, stamp)
+            return odometry.register_frame(points, stamp)
         if odometry.frames > 1 or self._first_scan is None:
-            return odometry.register_frame(deskew(points, point_time, odometry.last_delta))
-        first_motion = odometry.register_frame(points).relative
+            return odometry.register_frame(deskew(points, point_time, self._velocity(point_time)), stamp)
+        first = odometry.register_frame(points, stamp)
+        velocity = self._velocity(point_time)
         self.odometry = ScanToMapOdometry(self.config)
         self.odometry.threshold = odometry.threshold  # the start's deviation from standing still is a real sample
-        self.odometry.register_frame(deskew(*self._first_scan, first_motion))
-        self.odometry.last_delta = first_motion
+        first_points, first_time, first_stamp = self._first_scan
+        self.odometry.register_frame(deskew(first_points, first_time, velocity), first_stamp)
+        self.odometry.last_delta, self.odometry.last_dt = first.relative, odometry.last_dt
         self._first_scan = None
-        return self.odometry.register_frame(deskew(points, point_time, first_motion))
+        return self.odometry.register_frame(deskew(points, point_time, velocity), stamp)
+
+    def _velocity(self, point_time: np.ndarray) -> np.ndarray:
+        return constant_velocity(self.odometry.last_delta, self.odometry.last_dt, point_time)
 
 
-def sweep_motions(poses: np.ndarray) -> np.ndarray:
-    """(N, 4, 4) world poses of consecutive scans -> each scan's motion over its sweep, T_{t-1,t}.
-    The first scan has no predecessor and takes the second's motion (the speed it was moving at)."""
+def sweep_motions(poses: np.ndarray, stamps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 4, 4) world poses of consecutive scans and their (N,) stamps -> each scan's motion since
+    the scan before, T_{t-1,t}, and the seconds it took (for :func:`constant_velocity`). The first
+    scan has no predecessor and takes the second's (the speed it was moving at)."""
     motions = se3.relative_poses(poses)
+    intervals = np.diff(np.asarray(stamps, dtype=np.float64), prepend=np.nan)
     if len(motions) > 1:
-        motions[0] = motions[1]
-    return motions
+        motions[0], intervals[0] = motions[1], intervals[1]
+    return motions, intervals

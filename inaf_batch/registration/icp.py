@@ -6,7 +6,8 @@ KISS-ICP's structure with a point-to-plane objective; ``register_frame`` is:
 2. **downsample** - first point per voxel at ``map_voxel_factor * voxel_size``
    (the points added to the map) and, from those, at
    ``source_voxel_factor * voxel_size`` (the points registered);
-3. **predict** - constant velocity: ``pose_{t-1} @ relative_{t-1}``;
+3. **predict** - constant velocity: ``pose_{t-1} @ relative_{t-1}``, scaled by the
+   ratio of the times between the stamps where they are given (a dropped frame: twice it);
 4. **register** - robust (IRLS) Gauss-Newton point-to-plane ICP of the source
    against the world-frame local map (:mod:`.voxel_map`), correspondences
    within ``correspondence_factor * sigma``, Tukey kernel at
@@ -327,6 +328,13 @@ class AdaptiveThreshold:
             self._samples += 1
 
 
+def _interval(previous: float | None, stamp: float | None) -> float | None:
+    """Seconds between two stamps; None where one is unknown or they do not increase."""
+    if previous is None or stamp is None or not stamp > previous:
+        return None
+    return stamp - previous
+
+
 class ScanToMapOdometry:
     """Frame-by-frame LiDAR odometry: scan-to-local-map point-to-plane ICP.
 
@@ -350,6 +358,8 @@ class ScanToMapOdometry:
         )
         self.last_pose = np.eye(4)
         self.last_delta = np.eye(4)
+        self.last_dt: float | None = None  # s that last_delta took; None without increasing stamps
+        self.last_stamp: float | None = None
         self.frames = 0
 
     # ----------------------------------------------------------------- steps
@@ -379,9 +389,13 @@ class ScanToMapOdometry:
         source = voxel_down_sample(for_map, self.config.source_voxel_factor * v)
         return for_map, source
 
-    def predict(self) -> np.ndarray:
-        """Constant-velocity prediction of this frame's world pose."""
-        return self.last_pose @ self.last_delta
+    def predict(self, dt: float | None = None) -> np.ndarray:
+        """Constant-velocity prediction of the world pose of a frame ``dt`` s after the last: the
+        last motion, scaled by ``dt / last_dt`` where both are known (after a dropped frame the
+        sensor moves twice as far as in the last interval)."""
+        if dt is None or self.last_dt is None:
+            return self.last_pose @ self.last_delta
+        return self.last_pose @ se3.se3_exp((dt / self.last_dt) * se3.se3_log(self.last_delta))
 
     def register(
         self, source: np.ndarray, guess: np.ndarray
@@ -415,11 +429,13 @@ class ScanToMapOdometry:
         self.local_map.update(world, origin=pose[:3, 3])
 
     # ------------------------------------------------------------------ main
-    def register_frame(self, points: np.ndarray) -> FrameRegistration:
-        """Register one scan ((N,3) sensor frame) and add it to the local map."""
+    def register_frame(self, points: np.ndarray, stamp: float | None = None) -> FrameRegistration:
+        """Register one scan ((N,3) sensor frame; its stamp in s, when known) and add it to the
+        local map."""
         frame = self.preprocess(points)
         for_map, source = self.downsample(frame)
-        guess = self.predict()
+        dt = _interval(self.last_stamp, stamp)
+        guess = self.predict(dt)
         estimate, quality = self.register(source, guess)
         if self.frames > 0:
             self.threshold.update(se3.inverse(guess) @ estimate)
@@ -428,6 +444,8 @@ class ScanToMapOdometry:
         relative = se3.inverse(self.last_pose) @ pose
         self.update_map(for_map, pose)
         self.last_delta = relative
+        self.last_dt = dt
+        self.last_stamp = stamp
         self.last_pose = pose
         self.frames += 1
         return FrameRegistration(relative=relative.copy(), pose=pose.copy(), quality=quality)

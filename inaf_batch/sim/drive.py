@@ -46,7 +46,8 @@ class SimulatedDrive:
 
     def __init__(self, config: DriveConfig = DriveConfig()) -> None:
         self.config = config
-        self.trajectory: Trajectory = parse(config.trajectory, config.frames, config.seed)
+        # the scans follow each other at the sensor's rate: a 20 Hz drive has them 0.05 s apart
+        self.trajectory: Trajectory = parse(config.trajectory, config.frames, config.seed, config.sensor.rate_hz)
         self.scene_config = replace(
             config.scene,
             seed=(int(config.seed) * 1_000_003 + int(config.scene.seed)) & 0x7FFFFFFF,

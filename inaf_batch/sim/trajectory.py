@@ -16,7 +16,9 @@ column is fired from the pose at its own time.
   (:data:`KITTI_TR`; the writers go back with ``Tr @ L @ inv(Tr)``). Stamps are 0.1 s apart
   (``times_00.txt`` for 00); a slice keeps the frame numbers and stamps of the source and is
   not re-based (its first pose is the source's pose of that frame).
-* :func:`parse` turns a CLI-style spec (``"kitti:07"``, ``"loop"``) plus a frame range into one.
+* :func:`parse` turns a CLI-style spec (``"kitti:07"``, ``"loop"``) plus a frame range into one,
+  at a scan rate (10 Hz by default; a 20 Hz drive has its scans 0.05 s apart: presets are made at
+  that period, KITTI's 10 Hz ground truth is resampled and its frames count the resampled scans).
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ __all__ = [
     "DEFAULT_PRESET_FRAMES",
     "KITTI_SEQUENCES",
     "KITTI_TR",
+    "NATIVE_RATE_HZ",
     "PRESETS",
     "Trajectory",
     "kitti",
@@ -45,6 +48,7 @@ __all__ = [
 PRESETS = ("straight", "turns", "loop", "figure-eight", "stop-and-go", "corridor")
 KITTI_SEQUENCES = tuple(f"{i:02d}" for i in range(11))
 DEFAULT_PRESET_FRAMES = 1000  # a preset spec with an open frame range gets this many frames
+NATIVE_RATE_HZ = 10.0  # KITTI's scan rate, and the presets' default
 
 _DATA = Path(__file__).resolve().parent.parent / "data" / "kitti_gt_poses"
 
@@ -216,16 +220,28 @@ def _sequence_name(sequence: str | int) -> str:
     return f"{int(s):02d}"
 
 
-def kitti(sequence: str | int, start: int = 0, stop: int | None = None) -> Trajectory:
-    """The real KITTI ground truth of ``sequence`` (00..10), frames ``start..stop-1``, LiDAR frame."""
+def kitti(sequence: str | int, start: int = 0, stop: int | None = None, rate_hz: float = NATIVE_RATE_HZ) -> Trajectory:
+    """The real KITTI ground truth of ``sequence`` (00..10), frames ``start..stop-1``, LiDAR frame.
+    At another ``rate_hz`` than KITTI's 10 Hz the whole sequence is first resampled every
+    ``1 / rate_hz`` s from its first stamp (:meth:`Trajectory.interpolate`), frames renumbered."""
     seq = _sequence_name(sequence)
     stamps, L = _kitti_full(seq)
+    if rate_hz != NATIVE_RATE_HZ:
+        stamps, L = _resampled(stamps, L, rate_hz)
     n = len(L)
     stop = n if stop is None else min(int(stop), n)
     start = int(start)
     if start < 0 or start >= stop:
         raise ValueError(f"kitti:{seq} has frames 0..{n - 1}; empty range {start}:{stop}")
     return Trajectory(stamps[start:stop], L[start:stop], f"kitti:{seq}", np.arange(start, stop))
+
+
+def _resampled(stamps: np.ndarray, poses: np.ndarray, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
+    if not rate_hz > 0.0:
+        raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+    count = int(np.floor((stamps[-1] - stamps[0]) * rate_hz + 1e-9)) + 1
+    resampled = stamps[0] + np.arange(count) / rate_hz
+    return resampled, Trajectory(stamps, poses, "kitti").interpolate(resampled)
 
 
 # -------------------------------------------------------------------------------- presets
@@ -481,8 +497,9 @@ def preset(name: str, frames: int, seed: int = 0, period: float = 0.1) -> Trajec
 
 
 # ----------------------------------------------------------------------------------- parse
-def parse(spec: str, frames: tuple[int, int | None] = (0, None), seed: int = 0) -> Trajectory:
-    """``"kitti:NN"`` (real ground truth) or a preset name, frames ``start..stop-1``.
+def parse(spec: str, frames: tuple[int, int | None] = (0, None), seed: int = 0, rate_hz: float = NATIVE_RATE_HZ) -> Trajectory:
+    """``"kitti:NN"`` (real ground truth) or a preset name, frames ``start..stop-1``, scans
+    ``1 / rate_hz`` s apart.
 
     A preset is generated with ``stop`` frames (``DEFAULT_PRESET_FRAMES`` when open) and sliced,
     so its frame numbers and stamps match those of the whole preset drive.
@@ -491,10 +508,10 @@ def parse(spec: str, frames: tuple[int, int | None] = (0, None), seed: int = 0) 
     start = int(start)
     spec = spec.strip()
     if spec.lower().startswith("kitti:"):
-        return kitti(spec.split(":", 1)[1], start, stop)
+        return kitti(spec.split(":", 1)[1], start, stop, rate_hz)
     if spec not in PRESETS:
         raise ValueError(f"unknown trajectory {spec!r}: expected 'kitti:00'..'kitti:10' or one of {', '.join(PRESETS)}")
     total = DEFAULT_PRESET_FRAMES if stop is None else int(stop)
     if start < 0 or start >= total:
         raise ValueError(f"empty frame range {start}:{total} for preset {spec!r}")
-    return preset(spec, total, seed)[start:total]
+    return preset(spec, total, seed, period=1.0 / rate_hz)[start:total]

@@ -39,7 +39,7 @@ def compute(ctx: StageContext) -> None:
     odometry = DeskewingOdometry(ctx.config)
     frames, stamps, results = [], [], []
     for frame, stamp, points, point_time in ctx.progress(prefetch(iter_points(scans), depth=2), scans.rows, "icp_qe"):
-        results.append(odometry.register_frame(points, point_time))
+        results.append(odometry.register_frame(points, point_time, stamp))
         frames.append(frame)
         stamps.append(stamp)
     ctx.output.write_table(_table(frames, stamps, results))
@@ -48,7 +48,7 @@ def compute(ctx: StageContext) -> None:
 STAGE = register(
     Stage(
         name="icp_qe",
-        version=2,
+        version=3,
         inputs=("ingest",),
         config_type=IcpConfig,
         schema="registration",

@@ -16,7 +16,8 @@ import pyarrow as pa
 from inaf_batch.dag import Stage, StageContext, register
 from inaf_batch.prefetch import prefetch
 from inaf_batch.schemas import load_schema
-from inaf_batch.stages.tables import fixed_column, iter_deskewed_points, poses_column
+from inaf_batch.stages.deskewed_scans import iter_deskewed_points
+from inaf_batch.stages.tables import fixed_column, poses_column
 
 
 @dataclass(frozen=True)
@@ -133,7 +134,7 @@ def _table(rows: list[dict]) -> pa.Table:
 STAGE = register(
     Stage(
         name="loops",
-        version=4,
+        version=5,
         inputs=("ingest", "odometry"),
         config_type=LoopsConfig,
         schema="loops",

@@ -12,7 +12,8 @@ from inaf_batch.dag import Stage, StageContext, register
 from inaf_batch.prefetch import prefetch
 from inaf_batch.sources.base import Scan
 from inaf_batch.stages.ingest import scans_batch
-from inaf_batch.stages.tables import iter_deskewed_points, poses_column
+from inaf_batch.stages.deskewed_scans import iter_deskewed_points
+from inaf_batch.stages.tables import poses_column
 
 
 @dataclass(frozen=True)
@@ -56,7 +57,7 @@ def compute(ctx: StageContext) -> None:
 STAGE = register(
     Stage(
         name="map_scans",
-        version=2,
+        version=3,
         inputs=("ingest", "odometry"),
         config_type=MapScansConfig,
         schema="scans",

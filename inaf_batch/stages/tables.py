@@ -70,16 +70,3 @@ def iter_points(entry: CacheEntry, with_intensity: bool = False) -> Iterator[tup
             if time_offsets is not None and times[row].is_valid:
                 point_time = time_values[time_offsets[row] - time_offsets[0] : time_offsets[row + 1] - time_offsets[0]]
             yield int(frames[row]), float(stamps[row]), points, point_time
-
-
-def iter_deskewed_points(entry: CacheEntry, poses: np.ndarray, with_intensity: bool = False) -> Iterator[tuple[int, float, np.ndarray, np.ndarray | None]]:
-    """``iter_points`` with every scan that has point times moved into the sensor frame at its
-    stamp, by the motion the odometry ``poses`` (one per scan, in order) give its sweep."""
-    from inaf_batch.registration.deskew import deskew, sweep_motions
-
-    motions = sweep_motions(poses)
-    for index, (frame, stamp, points, point_time) in enumerate(iter_points(entry, with_intensity)):
-        if point_time is not None:
-            xyz = deskew(points, point_time, motions[index]).astype(points.dtype)
-            points = np.concatenate([xyz, points[:, 3:]], axis=1) if with_intensity else xyz
-        yield frame, stamp, points, point_time

@@ -1,8 +1,9 @@
 """Stages and the runner that plans, keys, reuses and computes them.
 
 A stage is a pure function of its upstream entries, its config section and (for ingest) the
-source: it writes one table of its declared schema. Its key hashes all of that, so a changed
-setting recomputes that stage and the ones after it, and nothing before.
+source: it writes one table of its declared schema. Its key hashes all of that and the code that
+computes it (see code_digest), so a changed setting or a changed function recomputes that stage
+and the ones after it, and nothing before.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from inaf_batch.cache import CacheEntry, CacheStore, EntryWriter
+from inaf_batch.code_digest import code_digest
 from inaf_batch.config import Pipeline, build_section, stable_hash
 from inaf_batch.errors import ConfigError, InputError
 from inaf_batch.schemas import TableSchema, load_schema
@@ -166,6 +168,8 @@ def plan(
             "stage": stage.name,
             "version": stage.version,
             "schema": stage.schema,
+            "columns": str(stage.table_schema.arrow),
+            "code": stage_code_digest(stage, source),
             "config": config,
             "inputs": {name: keys[name] for name in stage.inputs_in(names)},
             "source": fingerprint if stage.reads_source else None,
@@ -181,6 +185,13 @@ def plan(
         keys[stage.name] = key
         planned.append(PlannedStage(stage, config, key, cached=store.contains(stage.name, key)))
     return planned
+
+
+def stage_code_digest(stage: Stage, source: Source) -> str:
+    """The digest of the code that computes the stage: its module and every project module it
+    imports; for a stage that reads the source, the source reader's too."""
+    roots = (stage.compute.__module__,) + ((type(source).__module__,) if stage.reads_source else ())
+    return code_digest(roots)
 
 
 def _wanted(planned: list[PlannedStage], selection: Selection) -> tuple[list[PlannedStage], set[str]]:

@@ -1,0 +1,110 @@
+"""Digests of the code that computes a stage, for its cache key.
+
+A stage's entry depends on its own module and on every project module it imports, at any depth
+(the algorithm modules it calls, their helpers, defaults hidden in their dataclasses). The import
+graph is read from the source with ``ast``, not by importing, so a module imported inside a
+function counts as well. The engine (this module, the runner, the cache, config parsing, error
+types) is left out: it moves data, it does not compute it, and a change there must not throw
+every cached entry away.
+
+Each file is hashed by its tokens without comments or blank lines, so re-indenting a comment or
+fixing its wording keeps the cache; any change to code, a literal or a docstring does not.
+"""
+
+from __future__ import annotations
+
+import ast
+import hashlib
+import io
+import tokenize
+from functools import lru_cache
+from pathlib import Path
+
+PACKAGE = "inaf_batch"
+PACKAGE_DIR = Path(__file__).resolve().parent
+
+# The engine: what plans, keys, stores and streams entries, the error types, and the package
+# that registers every stage (importing one stage must not tie it to all the others).
+ENGINE_MODULES = frozenset(
+    f"{PACKAGE}.{name}"
+    for name in ("dag", "cache", "config", "schemas", "streaming_handoff", "prefetch", "errors", "code_digest", "api", "cli", "stages")
+)
+
+
+def module_file(module: str) -> Path | None:
+    """The source file of a project module (``inaf_batch.a.b``), or None for anything else."""
+    if module != PACKAGE and not module.startswith(PACKAGE + "."):
+        return None
+    relative = Path(*module.split(".")[1:])
+    for candidate in (PACKAGE_DIR / relative.with_suffix(".py"), PACKAGE_DIR / relative / "__init__.py"):
+        if relative.parts and candidate.is_file():
+            return candidate
+    return None
+
+
+def _package_of(module: str, path: Path) -> str:
+    return module if path.name == "__init__.py" else module.rpartition(".")[0]
+
+
+def imported_modules(module: str) -> set[str]:
+    """The project modules that ``module``'s source imports anywhere in its body, with the
+    packages whose ``__init__`` runs on the way (the top-level package's is only lazy names)."""
+    path = module_file(module)
+    if path is None:
+        return set()
+    found: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = _package_of(module, path).split(".")
+                anchor = anchor[: len(anchor) - (node.level - 1)]
+                base = ".".join([*anchor, base] if base else anchor)
+            found.add(base)
+            found.update(f"{base}.{alias.name}" for alias in node.names)  # `from pkg import submodule`
+    with_parents = set()
+    for name in found:
+        parts = name.split(".")
+        with_parents.update(".".join(parts[:i]) for i in range(2, len(parts) + 1))
+    return {name for name in with_parents if module_file(name) is not None}
+
+
+def code_closure(roots: tuple[str, ...]) -> tuple[str, ...]:
+    """Every project module the roots reach through their imports, the engine left out."""
+    seen: set[str] = set()
+    pending = [root for root in roots if root not in ENGINE_MODULES]
+    while pending:
+        module = pending.pop()
+        if module in seen or module_file(module) is None:
+            continue
+        seen.add(module)
+        pending.extend(m for m in imported_modules(module) if m not in seen and m not in ENGINE_MODULES)
+    return tuple(sorted(seen))
+
+
+@lru_cache(maxsize=None)
+def _file_digest(path: Path, mtime_ns: int, size: int) -> str:
+    digest = hashlib.sha256()
+    skipped = {tokenize.COMMENT, tokenize.NL, tokenize.ENCODING}
+    with io.open(path, "rb") as handle:
+        for token in tokenize.tokenize(handle.readline):
+            if token.type not in skipped:
+                digest.update(f"{token.type}:{token.string}\x00".encode())
+    return digest.hexdigest()
+
+
+def file_digest(path: Path) -> str:
+    stat = path.stat()
+    return _file_digest(path, stat.st_mtime_ns, stat.st_size)
+
+
+def code_digest(roots: tuple[str, ...]) -> str:
+    """One digest over the closure of ``roots``: module names and their token digests."""
+    digest = hashlib.sha256()
+    for module in code_closure(roots):
+        path = module_file(module)
+        assert path is not None
+        digest.update(f"{module}={file_digest(path)}\n".encode())
+    return digest.hexdigest()

@@ -1,0 +1,76 @@
+"""Cache keys follow the code: an edited algorithm function re-keys the stage that calls it and the
+stages after it, and nothing before; a comment does not. Measured on a copy of the package with one
+function edited, planned by the real CLI in a process of its own."""
+
+from __future__ import annotations
+
+import re
+import shutil
+from pathlib import Path
+
+import pytest
+
+from tests.test_wheel import run_cli_from
+
+PACKAGE = Path(__file__).resolve().parent.parent / "inaf_batch"
+PIPELINE = "icp_lc"  # ingest, icp_qe, odometry, loops, backend, map_scans, map, metrics
+
+
+def _copy_package(where: Path) -> Path:
+    shutil.copytree(PACKAGE, where / "inaf_batch", ignore=shutil.ignore_patterns("__pycache__", "weights"))
+    (where / "inaf_batch" / "weights").symlink_to(PACKAGE / "weights")
+    return where
+
+
+def _keys(site: Path, root: Path, cwd: Path) -> dict[str, str]:
+    done = run_cli_from(site, cwd, "stages", "--pipeline", PIPELINE, "--input", str(root), "--sequence", "00", "--cache-dir", str(cwd / "cache"))
+    assert done.returncode == 0, done.stderr
+    rows = re.findall(r"^\s+(\w+)\s+v\d+\s+([0-9a-f]{32})", done.stdout, flags=re.M)
+    assert len(rows) == 8, done.stdout
+    return dict(rows)
+
+
+def _edit_function(path: Path, name: str, line: str) -> None:
+    """Put `line` first in the body of function `name` (after its possibly multi-line signature)."""
+    lines = path.read_text().splitlines(keepends=True)
+    start = next(i for i, text in enumerate(lines) if re.match(rf"\s*def {name}\(", text))
+    end = next(i for i in range(start, len(lines)) if lines[i].rstrip().endswith(":"))
+    indent = re.match(r"\s*", lines[start]).group(0) + "    "
+    lines.insert(end + 1, f"{indent}{line}\n")
+    path.write_text("".join(lines))
+
+
+def _changed(before: dict[str, str], after: dict[str, str]) -> set[str]:
+    return {name for name in before if before[name] != after[name]}
+
+
+@pytest.fixture
+def package_copy(tmp_path, kitti_copy):
+    site = _copy_package(tmp_path / "site")
+    cwd = tmp_path / "work"
+    cwd.mkdir()
+    return site, kitti_copy(3), cwd
+
+
+@pytest.mark.parametrize(
+    "module, function, recomputed",
+    [
+        ("backend/pose_graph.py", "_sigmas", {"backend", "map", "metrics"}),
+        ("backend/scan_context.py", "ring_key", {"loops", "backend", "map", "metrics"}),
+        ("registration/icp.py", "kernel_weights", {"icp_qe", "odometry", "loops", "backend", "map_scans", "map", "metrics"}),
+        ("evaluation/kitti_metric.py", "kitti_errors", {"metrics"}),
+    ],
+)
+def test_an_edited_function_rekeys_its_stage_and_what_follows(package_copy, module, function, recomputed):
+    site, root, cwd = package_copy
+    before = _keys(site, root, cwd)
+    _edit_function(site / "inaf_batch" / module, function, "edited = 1  # a real statement")
+    assert _changed(before, _keys(site, root, cwd)) == recomputed
+
+
+def test_a_comment_or_the_engine_changes_no_key(package_copy):
+    site, root, cwd = package_copy
+    before = _keys(site, root, cwd)
+    _edit_function(site / "inaf_batch" / "backend" / "pose_graph.py", "_sigmas", "# only a comment")
+    _edit_function(site / "inaf_batch" / "cache.py", "file_sha256", "edited = 1")  # the engine moves data
+    assert _keys(site, root, cwd) == before

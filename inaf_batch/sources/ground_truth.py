@@ -132,14 +132,11 @@ class PoseTrack:
         return int(self.stamps_ns[0]), int(self.stamps_ns[-1])
 
     def covers(self, stamps_ns: np.ndarray) -> np.ndarray:
-        low, high = self.span_ns
-        return (stamps_ns >= low) & (stamps_ns <= high)
+        return within(self.span_ns, stamps_ns)
 
     def interpolate(self, stamps_ns: np.ndarray) -> np.ndarray:
         """(N, 4, 4) poses at ``stamps_ns`` (all within the span: check with ``covers``)."""
-        stamps_ns = np.asarray(stamps_ns, dtype=np.int64)
-        if not self.covers(stamps_ns).all():
-            raise PoseError("a stamp outside the ground truth's span")
+        stamps_ns = checked_stamps(self.span_ns, stamps_ns)
         m = len(self.stamps_ns)
         upper = np.clip(np.searchsorted(self.stamps_ns, stamps_ns, side="left"), 0, m - 1)
         exact = self.stamps_ns[upper] == stamps_ns
@@ -185,16 +182,26 @@ class GroundTruth:
         return max(low for low, _ in spans), min(high for _, high in spans)
 
     def covers(self, stamps_ns: np.ndarray) -> np.ndarray:
-        low, high = self.span_ns
-        return (stamps_ns >= low) & (stamps_ns <= high)
+        return within(self.span_ns, stamps_ns)
 
     def interpolate(self, stamps_ns: np.ndarray) -> np.ndarray:
         """(N, 4, 4) poses of the clouds' frame at ``stamps_ns`` (all within the span)."""
-        stamps_ns = np.asarray(stamps_ns, dtype=np.int64)
-        if not self.covers(stamps_ns).all():
-            raise PoseError("a stamp outside the ground truth's span")
+        stamps_ns = checked_stamps(self.span_ns, stamps_ns)
         to_cloud = self.chain.poses_at(stamps_ns)
         return to_cloud if self.track is None else self.track.interpolate(stamps_ns) @ to_cloud
+
+
+def within(span_ns: tuple[int, int], stamps_ns: np.ndarray) -> np.ndarray:
+    low, high = span_ns
+    return (stamps_ns >= low) & (stamps_ns <= high)
+
+
+def checked_stamps(span_ns: tuple[int, int], stamps_ns: np.ndarray) -> np.ndarray:
+    """The stamps as int64 ns, all inside the span (interpolation never extrapolates)."""
+    stamps_ns = np.asarray(stamps_ns, dtype=np.int64)
+    if not within(span_ns, stamps_ns).all():
+        raise PoseError("a stamp outside the ground truth's span")
+    return stamps_ns
 
 
 def _slerp(q0: np.ndarray, q1: np.ndarray, f: np.ndarray) -> np.ndarray:

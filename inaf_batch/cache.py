@@ -1,24 +1,43 @@
 """Content-addressed store of stage outputs: one folder per (stage, key) with Parquet files and a
 manifest of their sizes and checksums.
 
-An entry is written under a temporary name and renamed into place once complete, so a crash never
-leaves a half entry where a reader would find it; a lock file keeps two runs from computing one key
-at once; an entry whose files do not match its manifest is removed and recomputed, never trusted.
+The store is shared by every run that points at it, on one host or several (shared storage):
+
+- An entry is written under a temporary name and renamed into place once complete; one that is
+  already there is first renamed aside whole, then removed. A run that found the entry holds its
+  folder and files open (`_Pinned`) from validation on, so it reads the entry it validated to the
+  end, whoever replaces or removes it meanwhile; a run arriving during a replacement finds the old
+  entry, the new one or (for the instant between the two renames) none, never a mix. A SIGKILL at
+  any point leaves the old entry, the new one or none in place, plus temporary folders for gc.
+- A lock file per key (flock) keeps two runs from computing one key at once; `gc` takes it without
+  waiting before it removes anything of that key, and skips the key when a run holds it.
+- A temporary folder has an owner record beside it (`Owner`: host, pid, the pid's start time, its
+  pid namespace) whose mtime its process refreshes. `gc` leaves the folder alone while the writer
+  lives: on this host, while the pid runs with the recorded start time (a reused pid has
+  another); from another host, until the record has not been refreshed for `lock_ttl()` seconds.
+- An entry whose files do not match its manifest is removed and recomputed, never trusted.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
+import functools
 import hashlib
 import json
+import math
 import os
 import shutil
+import socket
+import stat
+import threading
 import time
 import uuid
+import weakref
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -32,11 +51,32 @@ from inaf_batch.schemas import TableSchema, check, load_schema
 MANIFEST = "manifest.json"
 VERIFIED = ".verified.json"  # each file's size, mtime, ctime and inode when its checksum last matched
 TABLE = "table.parquet"
-_TMP_PREFIX = ".tmp-"
+_TMP_PREFIX = ".tmp-"  # every folder that is no entry: a writer's `.tmp-KEY-PID-RANDOM`, or set aside
+_ASIDE_KINDS = ("old-", "corrupt-")  # `.tmp-old-KEY-RANDOM`: replaced or removed, read by nobody by name
+_OWNER_PREFIX = ".owner-"  # `.owner-KEY-PID-RANDOM`: the owner record of `.tmp-KEY-PID-RANDOM`
+LOCK_TTL_S = 600.0  # default of $INAF_CACHE_LOCK_TTL
+_LOOKUP_ATTEMPTS = 3  # an entry replaced while it is validated is looked up again
+# Opening /proc/self/fd/N opens the very file that descriptor N holds, renamed or unlinked since.
+_FD_DIR = next((d for d in ("/proc/self/fd", "/dev/fd") if os.path.isdir(d)), None)
 
 
 def default_cache_dir() -> Path:
     return Path(os.environ.get("INAF_CACHE_DIR", ".inaf-cache"))
+
+
+def lock_ttl() -> float:
+    """Seconds `gc` still takes a writer on another host for alive after its last heartbeat
+    ($INAF_CACHE_LOCK_TTL, default 600; writers refresh theirs every tenth of it)."""
+    text = os.environ.get("INAF_CACHE_LOCK_TTL")
+    if text is None:
+        return LOCK_TTL_S
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise CacheError(f"INAF_CACHE_LOCK_TTL={text!r}: not a positive number of seconds")
+    return value
 
 
 def file_sha256(path: Path) -> str:
@@ -55,14 +95,96 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def _close_fds(dir_fd: int, files: dict[str, int]) -> None:
+    for fd in [*files.values(), dir_fd]:
+        with contextlib.suppress(OSError):
+            os.close(fd)
+
+
+class _Pinned:
+    """An entry's folder and files held open. Validation reads through these descriptors and so do
+    the reads after it: renaming the folder aside and unlinking its files (a replacement, gc) takes
+    nothing from a reader that holds them, since an open file outlives its name."""
+
+    def __init__(self, folder: Path, dir_fd: int) -> None:
+        self.folder = folder  # where it was opened (messages, and a fallback without /proc)
+        self.dir_fd = dir_fd
+        self.manifest: dict[str, Any] = {}
+        self.files: dict[str, int] = {}
+        self.stats: dict[str, os.stat_result] = {}  # the manifest's and every file's, as opened
+        self.close = weakref.finalize(self, _close_fds, dir_fd, self.files)
+        self.problem = self._load()  # None when every file is there with its manifest's size
+
+    @classmethod
+    def open(cls, path: Path) -> _Pinned | None:
+        """None when there is no folder at `path` (or none this process may read: not an entry to it)."""
+        try:
+            dir_fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+        except OSError:
+            return None
+        return cls(path, dir_fd)
+
+    def _load(self) -> str | None:
+        try:
+            with os.fdopen(os.open(MANIFEST, os.O_RDONLY, dir_fd=self.dir_fd), "rb") as handle:
+                self.stats[MANIFEST] = os.fstat(handle.fileno())
+                manifest = json.loads(handle.read())
+            sizes = {str(name): int(info["bytes"]) for name, info in manifest["files"].items()}
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            return "missing or unreadable manifest"
+        self.manifest = manifest
+        for name, size in sizes.items():
+            if "/" in name or name in (".", ".."):
+                return f"{name}: not a file of the entry"
+            try:
+                fd = os.open(name, os.O_RDONLY, dir_fd=self.dir_fd)
+            except OSError:
+                return f"{name} is missing"
+            self.files[name] = fd
+            self.stats[name] = st = os.fstat(fd)
+            if not stat.S_ISREG(st.st_mode):
+                return f"{name} is missing"
+            if st.st_size != size:
+                return f"{name} has {st.st_size} bytes, the manifest says {size}"
+        return None
+
+    def path_of(self, name: str) -> Path:
+        """A path that opens the held file itself, wherever its name has gone."""
+        if _FD_DIR is None or name not in self.files:
+            return self.folder / name
+        return Path(f"{_FD_DIR}/{self.files[name]}")
+
+    def mismatch(self) -> str | None:
+        """What does not match its checksum, if anything (every file read whole)."""
+        for name, info in self.manifest["files"].items():
+            if file_sha256(self.path_of(name)) != info["sha256"]:
+                return f"{name} does not match its checksum"
+        return None
+
+    def still_at(self, path: Path) -> bool:
+        """Whether `path` still names this folder (not replaced, not removed)."""
+        try:
+            here, held = os.stat(path), os.fstat(self.dir_fd)
+        except OSError:
+            return False
+        return (here.st_dev, here.st_ino) == (held.st_dev, held.st_ino)
+
+    def touch(self) -> None:
+        """Marks the folder used, for `cache gc --older-than`."""
+        with contextlib.suppress(OSError, NotImplementedError):
+            os.utime(self.dir_fd if os.utime in os.supports_fd else self.folder)
+
+
 @dataclass(frozen=True)
 class CacheEntry:
-    """A complete, verified entry."""
+    """A complete, verified entry. Its files are held open (`_pinned`) from validation on, so they
+    read as validated even if another run replaces or removes the entry meanwhile."""
 
     stage: str
     key: str
     path: Path
     manifest: dict[str, Any]
+    _pinned: _Pinned | None = field(default=None, compare=False, repr=False)
 
     @property
     def meta(self) -> dict[str, Any]:
@@ -78,9 +200,10 @@ class CacheEntry:
         return load_schema(name, int(version))
 
     def parquet(self) -> pq.ParquetFile:
+        source = self._pinned.path_of(TABLE) if self._pinned is not None else self.path / TABLE
         # pre_buffer off: with it, iter_batches kept every row group it had read buffered, so reading
         # a 500-scan entry grew to 500 MiB (4.6 GB for 4,541 scans) instead of one row group's 30
-        handle = pq.ParquetFile(self.path / TABLE, pre_buffer=False)
+        handle = pq.ParquetFile(source, pre_buffer=False)
         expected = self.schema.arrow
         if not handle.schema_arrow.remove_metadata().equals(expected.remove_metadata()):
             raise CacheError(f"{self.path / TABLE}: schema does not match {self.schema.tag}")
@@ -158,7 +281,8 @@ class TableWriter:
 
 @dataclass
 class EntryWriter:
-    """Collects one entry in a temporary folder; `commit` makes it visible atomically."""
+    """Collects one entry in a temporary folder; `commit` makes it visible atomically. Commit under
+    `CacheStore.lock(stage, key)`, as `dag.run` does: gc then leaves the key alone meanwhile."""
 
     store: "CacheStore"
     stage: str
@@ -206,12 +330,46 @@ class EntryWriter:
             with item.open("rb") as handle:
                 os.fsync(handle.fileno())
         _fsync_dir(self.tmp)
+        pinned = _Pinned.open(self.tmp)  # held across the rename: this run reads what it wrote, whoever replaces it
         final = self.store.entry_path(self.stage, self.key)
-        if final.exists():  # a forced recompute replaces the old entry
-            shutil.rmtree(final)
-        os.rename(self.tmp, final)
+        _swap_in(self.tmp, final)
         _fsync_dir(final.parent)
-        return CacheEntry(self.stage, self.key, final, manifest)
+        return CacheEntry(self.stage, self.key, final, manifest, pinned)
+
+
+def _set_aside(path: Path, kind: str) -> Path | None:
+    """Renames a folder out of readers' way (one rename: they find all of it or none); None if absent."""
+    aside = path.with_name(f"{_TMP_PREFIX}{kind}{path.name}-{uuid.uuid4().hex[:8]}")
+    try:
+        os.rename(path, aside)
+    except FileNotFoundError:
+        return None
+    return aside
+
+
+def _remove(path: Path, kind: str) -> None:
+    aside = _set_aside(path, kind)
+    if aside is not None:
+        shutil.rmtree(aside, ignore_errors=True)
+
+
+def _swap_in(tmp: Path, final: Path) -> None:
+    """Moves a complete entry to `final`; an entry there is first renamed aside whole, then removed
+    (readers holding it keep their open files). rmtree(final) before the rename, as this used to
+    do, let a reader see the old entry half gone."""
+    for _ in range(5):
+        aside = _set_aside(final, "old-")
+        try:
+            os.rename(tmp, final)
+            return
+        except OSError as exc:
+            if exc.errno not in (errno.ENOTEMPTY, errno.EEXIST):
+                raise
+            # another writer, not holding the key's lock, put its entry there in between: again
+        finally:
+            if aside is not None:
+                shutil.rmtree(aside, ignore_errors=True)
+    raise CacheError(f"{final}: other writers keep replacing this entry")
 
 
 class CacheStore:
@@ -223,155 +381,345 @@ class CacheStore:
         return self.root / stage / key
 
     def lookup(self, stage: str, key: str) -> CacheEntry | None:
-        """The entry if it is complete and intact; a damaged one is removed so it gets recomputed."""
+        """The entry if it is complete and intact; a damaged one is removed so it gets recomputed.
+        What is validated is held open in the entry returned (see `_Pinned`)."""
         path = self.entry_path(stage, key)
-        if not path.is_dir():
-            return None
-        # Hashing a multi-GB scans entry on every run would cost more than a backend re-run: a file
-        # whose stat is as it was when its checksum last matched is not hashed again (a write,
-        # truncation or replacement changes mtime or ctime); `cache verify` always hashes.
-        full = self.verify_checksums and not _unchanged_since_verified(path)
-        problem = self._problem(path, full=full)
-        if problem:
-            self._discard(path)
-            return None
-        if full:
-            _remember_verified(path)
-        manifest = json.loads((path / MANIFEST).read_text())
-        with contextlib.suppress(OSError):
-            os.utime(path)  # last use, for `cache gc --older-than`
-        return CacheEntry(stage, key, path, manifest)
+        for _ in range(_LOOKUP_ATTEMPTS):
+            pinned = _Pinned.open(path)
+            if pinned is None:
+                return None
+            # Hashing a multi-GB scans entry on every run would cost more than a backend re-run: a
+            # file whose stat is as it was when its checksum last matched is not hashed again (a
+            # write, truncation or replacement changes mtime or ctime); `cache verify` always hashes.
+            full = pinned.problem is None and self.verify_checksums and not _unchanged_since_verified(pinned)
+            problem = pinned.problem or (pinned.mismatch() if full else None)
+            if problem is None:
+                if full:
+                    _remember_verified(pinned)
+                pinned.touch()
+                return CacheEntry(stage, key, path, pinned.manifest, pinned)
+            if pinned.still_at(path):
+                self._discard(path, pinned)
+                pinned.close()
+                return None
+            pinned.close()  # replaced or removed while being read: not damaged, look again
+        return None
 
     def contains(self, stage: str, key: str) -> bool:
         """A cheap look (manifest and sizes); `lookup` verifies checksums before an entry is read."""
-        path = self.entry_path(stage, key)
-        return path.is_dir() and self._problem(path, full=False) is None
+        return self._check(self.entry_path(stage, key), full=False) is None
 
     def verify(self, entry_path: Path) -> str | None:
         """None when the entry is intact, else what is wrong with it."""
-        return self._problem(entry_path, full=True)
+        return self._check(entry_path, full=True)
 
     @staticmethod
-    def _problem(path: Path, full: bool) -> str | None:
-        try:
-            manifest = json.loads((path / MANIFEST).read_text())
-            files = manifest["files"]
-        except (OSError, ValueError, KeyError, TypeError):
-            return "missing or unreadable manifest"
-        for name, info in files.items():
-            item = path / name
-            if not item.is_file():
-                return f"{name} is missing"
-            if item.stat().st_size != info["bytes"]:
-                return f"{name} has {item.stat().st_size} bytes, the manifest says {info['bytes']}"
-            if full and file_sha256(item) != info["sha256"]:
-                return f"{name} does not match its checksum"
-        return None
+    def _check(path: Path, full: bool) -> str | None:
+        """What is wrong with the entry at `path`; one replaced while it is read is read again."""
+        problem = "missing or unreadable manifest"
+        for _ in range(_LOOKUP_ATTEMPTS):
+            pinned = _Pinned.open(path)
+            if pinned is None:
+                return problem
+            try:
+                problem = pinned.problem or (pinned.mismatch() if full else None)
+                if problem is None or pinned.still_at(path):
+                    return problem
+            finally:
+                pinned.close()
+        return problem
 
-    def _discard(self, path: Path) -> None:
-        aside = path.with_name(f"{_TMP_PREFIX}corrupt-{path.name}-{uuid.uuid4().hex[:8]}")
-        with contextlib.suppress(OSError):
-            os.rename(path, aside)
-            shutil.rmtree(aside, ignore_errors=True)
+    def _discard(self, path: Path, pinned: _Pinned) -> None:
+        """Removes a damaged entry, under its key's lock, unless another run has replaced it since
+        it was found damaged (the new entry is not this one to judge)."""
+        try:
+            with self.lock(path.parent.name, path.name):
+                if pinned.still_at(path):
+                    _remove(path, "corrupt-")
+        except CacheError:
+            pass  # a read-only cache: the entry stays, and misses every time
 
     @contextlib.contextmanager
-    def lock(self, stage: str, key: str) -> Iterator[None]:
-        """Exclusive lock on one key across processes; a second run waits, then finds the entry."""
+    def lock(self, stage: str, key: str, wait: bool = True) -> Iterator[bool]:
+        """Exclusive lock on one key across processes (flock on `STAGE/KEY.lock`; on shared storage
+        it spans hosts where the file system shares flock, as NFSv4, CephFS and Lustre with -o flock
+        do). A second run waits, then finds the entry. With wait=False, yields False at once when
+        another holds it. Re-entrant in one thread: a run that holds it may look the key up."""
         folder = self.root / stage
+        path = folder / f"{key}.lock"
+        name = os.path.abspath(path)
+        held = _HELD.depth
+        if name in held:
+            held[name] += 1
+            try:
+                yield True
+            finally:
+                held[name] -= 1
+            return
         try:
             folder.mkdir(parents=True, exist_ok=True)
-            handle = open(folder / f"{key}.lock", "a+")
+            handle = open(path, "a+")
         except OSError as exc:
             raise CacheError(f"{folder}: cannot write the cache ({exc.strerror})") from None
         with handle:
-            fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
+            if not _flock(handle.fileno(), wait):
+                yield False
+                return
+            held[name] = 1
             try:
-                yield
+                yield True
             finally:
+                del held[name]
                 fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
 
     @contextlib.contextmanager
     def writer(self, stage: str, key: str, schema: TableSchema) -> Iterator[EntryWriter]:
-        """A temporary entry; removed whole if the body raises, so no partial entry survives."""
-        tmp = self.root / stage / f"{_TMP_PREFIX}{key}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        """A temporary entry; removed whole if the body raises, so no partial entry survives. Its
+        owner record is written before the folder (gc never finds one of these without it) and kept
+        fresh by this process until the body ends."""
+        folder = self.root / stage
+        token = f"{key}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        tmp, record = folder / f"{_TMP_PREFIX}{token}", folder / f"{_OWNER_PREFIX}{token}"
+        _HEARTBEAT.add(record)  # first: a bad $INAF_CACHE_LOCK_TTL fails here, before anything is made
         try:
-            tmp.mkdir(parents=True)
-        except OSError as exc:
-            raise CacheError(f"{tmp.parent}: cannot write the cache ({exc.strerror})") from None
-        entry = EntryWriter(self, stage, key, schema, tmp)
-        try:
-            yield entry
-        except OSError as exc:
-            entry.abort()
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise CacheError(f"{tmp.parent}: writing the {stage} entry failed ({exc.strerror or exc})") from None
-        except BaseException:
-            entry.abort()
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
+            try:
+                folder.mkdir(parents=True, exist_ok=True)
+                _write_owner(record)
+                tmp.mkdir()
+            except OSError as exc:
+                raise CacheError(f"{folder}: cannot write the cache ({exc.strerror})") from None
+            entry = EntryWriter(self, stage, key, schema, tmp)
+            try:
+                yield entry
+            except OSError as exc:
+                entry.abort()
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise CacheError(f"{tmp.parent}: writing the {stage} entry failed ({exc.strerror or exc})") from None
+            except BaseException:
+                entry.abort()
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise
+        finally:
+            _HEARTBEAT.discard(record)
+            with contextlib.suppress(OSError):
+                record.unlink()  # after the folder has gone (committed or removed), never before
+
+    def _stage_dirs(self) -> list[Path]:
+        if not self.root.is_dir():
+            return []
+        return sorted(p for p in self.root.iterdir() if p.is_dir())
 
     def entries(self) -> Iterator[tuple[str, str, Path]]:
-        if not self.root.is_dir():
-            return
-        for stage_dir in sorted(p for p in self.root.iterdir() if p.is_dir()):
+        for stage_dir in self._stage_dirs():
             for entry in sorted(p for p in stage_dir.iterdir() if p.is_dir() and not p.name.startswith(_TMP_PREFIX)):
                 yield stage_dir.name, entry.name, entry
 
     def leftovers(self) -> Iterator[Path]:
-        """Temporary folders of runs that died before committing."""
-        if not self.root.is_dir():
-            return
-        for stage_dir in self.root.iterdir():
-            if stage_dir.is_dir():
-                yield from (p for p in stage_dir.iterdir() if p.is_dir() and p.name.startswith(_TMP_PREFIX))
+        """Temporary folders: runs writing, runs that died before committing, entries set aside."""
+        for stage_dir in self._stage_dirs():
+            yield from (p for p in stage_dir.iterdir() if p.is_dir() and p.name.startswith(_TMP_PREFIX))
 
     def gc(self, older_than_days: float | None = None, dry_run: bool = False, checksums: bool = True) -> list[Path]:
-        """Remove leftovers of dead runs, damaged entries, and entries unused for the given days."""
-        removed: list[Path] = []
+        """Remove what no run uses: temporary folders of writers that are gone, entries set aside,
+        owner records of writers that are gone, damaged entries, and entries unused for the given days.
+
+        A key's files are removed under its lock, taken without waiting: a key that a run holds
+        (computing it, replacing it, validating it) is skipped, and so is a temporary folder whose
+        owner lives (`owner_alive`). Lock files stay: unlinking one while a run waits on it would
+        let a third run lock a new file and hold the key beside the second."""
+        lock_ttl()  # a bad $INAF_CACHE_LOCK_TTL is reported before anything is judged by it
         cutoff = time.time() - older_than_days * 86400 if older_than_days is not None else None
-        for path in self.leftovers():
-            if not _owner_alive(path):  # a live writer's folder is work in progress
-                removed.append(path)
-        for _, _, path in self.entries():
-            if self._problem(path, full=checksums) or (cutoff is not None and path.stat().st_mtime < cutoff):
-                removed.append(path)
-        if not dry_run:
-            for path in removed:
-                shutil.rmtree(path, ignore_errors=True)
+        removed = [p for p in self.leftovers() if self._gc_leftover(p, dry_run)]
+        removed += [p for p in self._orphan_records() if _gc_record(p, dry_run)]
+        removed += [p for stage, key, p in self.entries() if self._gc_entry(stage, key, p, cutoff, checksums, dry_run)]
         return removed
 
+    def _gc_leftover(self, path: Path, dry_run: bool) -> bool:
+        """Removes one temporary folder unless its writer may live; True if it is (would be) gone."""
+        token = path.name[len(_TMP_PREFIX):]
+        if token.startswith(_ASIDE_KINDS):  # its readers hold its files open: nobody needs its name
+            if not dry_run:
+                shutil.rmtree(path, ignore_errors=True)
+            return True
+        record = path.with_name(_OWNER_PREFIX + token)
+        if dry_run:
+            return not _writer_alive(record, token)
+        with self.lock(path.parent.name, token.rsplit("-", 2)[0], wait=False) as free:
+            if not free or _writer_alive(record, token):
+                return False
+            shutil.rmtree(path, ignore_errors=True)
+            with contextlib.suppress(OSError):
+                record.unlink()  # after the folder: a gc killed in between leaves it a record to judge by
+            return True
 
-def _signatures(path: Path) -> dict[str, list[int]]:
-    files = json.loads((path / MANIFEST).read_text())["files"]
-    stats = {name: (path / name).stat() for name in [MANIFEST, *files]}
+    def _orphan_records(self) -> Iterator[Path]:
+        """Owner records without their folder: a writer about to make it, or one killed after its commit."""
+        for stage_dir in self._stage_dirs():
+            for record in sorted(stage_dir.glob(f"{_OWNER_PREFIX}*")):
+                if not record.with_name(_TMP_PREFIX + record.name[len(_OWNER_PREFIX):]).exists():
+                    yield record
+
+    def _gc_entry(self, stage: str, key: str, path: Path, cutoff: float | None, checksums: bool, dry_run: bool) -> bool:
+        """Removes an entry that is damaged or unused since `cutoff`, unless a run holds its key."""
+        stale = cutoff is not None and _used_before(path, cutoff)
+        pinned = None if stale else _Pinned.open(path)
+        try:
+            if not stale and not _damaged(pinned, path, checksums):
+                return False
+            if dry_run:
+                return True
+            with self.lock(stage, key, wait=False) as free:
+                # judged again under the lock: a run may have used or replaced the entry since
+                if not free or (stale and not _used_before(path, cutoff)) or (pinned is not None and not pinned.still_at(path)):
+                    return False
+                _remove(path, "old-")
+                return True
+        finally:
+            if pinned is not None:
+                pinned.close()
+
+
+def _damaged(pinned: _Pinned | None, path: Path, checksums: bool) -> bool:
+    """Whether the entry held is damaged and still the one at `path` (not a new one put there since)."""
+    if pinned is None:
+        return False
+    problem = pinned.problem or (pinned.mismatch() if checksums else None)
+    return problem is not None and pinned.still_at(path)
+
+
+def _flock(fd: int, wait: bool) -> bool:
+    """Takes the exclusive flock; False when another holds it and we are not to wait."""
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+    except BlockingIOError:
+        return False
+    return True
+
+
+def _used_before(path: Path, cutoff: float | None) -> bool:
+    try:
+        return cutoff is not None and path.stat().st_mtime < cutoff
+    except OSError:
+        return False
+
+
+def _signatures(pinned: _Pinned) -> dict[str, list[int]]:
+    stats = {name: pinned.stats[name] for name in [MANIFEST, *pinned.manifest["files"]]}
     return {name: [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino] for name, st in stats.items()}
 
 
-def _unchanged_since_verified(path: Path) -> bool:
+def _unchanged_since_verified(pinned: _Pinned) -> bool:
     try:
-        return json.loads((path / VERIFIED).read_text()) == _signatures(path)
+        with os.fdopen(os.open(VERIFIED, os.O_RDONLY, dir_fd=pinned.dir_fd), "rb") as handle:
+            return json.loads(handle.read()) == _signatures(pinned)
     except (OSError, ValueError, KeyError, TypeError):
         return False
 
 
-def _remember_verified(path: Path) -> None:
-    """Best effort: a read-only cache is simply hashed again next time."""
-    tmp = path / f"{_TMP_PREFIX}{VERIFIED}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+def _remember_verified(pinned: _Pinned) -> None:
+    """Best effort: a read-only cache is simply hashed again next time. Written through the folder
+    held open, so it lands in the entry that was verified even if that one was replaced since."""
+    tmp = f"{_TMP_PREFIX}{VERIFIED}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     try:
-        tmp.write_text(json.dumps(_signatures(path)))
-        os.replace(tmp, path / VERIFIED)
+        text = json.dumps(_signatures(pinned))
+        with os.fdopen(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644, dir_fd=pinned.dir_fd), "w") as handle:
+            handle.write(text)
+        os.replace(tmp, VERIFIED, src_dir_fd=pinned.dir_fd, dst_dir_fd=pinned.dir_fd)
     except (OSError, ValueError, KeyError, TypeError):
         with contextlib.suppress(OSError):
-            tmp.unlink()
+            os.unlink(tmp, dir_fd=pinned.dir_fd)
 
 
-def _owner_alive(tmp: Path) -> bool:
-    """Temporary folders carry their writer's pid; a folder whose writer is gone is a leftover."""
-    try:
-        pid = int(tmp.name.rsplit("-", 2)[-2])
-    except (ValueError, IndexError):
+class _Held(threading.local):
+    """The lock files this thread holds, with their depth: re-entering one must not wait on itself."""
+
+    def __init__(self) -> None:
+        self.depth: dict[str, int] = {}
+
+
+_HELD = _Held()
+
+
+# --- who owns a temporary folder, and whether it still runs --------------------------------------
+
+
+@dataclass(frozen=True)
+class Owner:
+    """The process writing a temporary folder, as its owner record says: enough for gc on any host
+    to tell whether it still runs."""
+
+    host: str  # socket.gethostname()
+    pid: int
+    started: int | None  # the pid's start time (/proc/PID/stat, ticks after boot): a reused pid has another
+    namespace: str | None  # boot id and pid namespace: a host name can hide several (a reboot, containers)
+
+    @classmethod
+    def me(cls) -> Owner:
+        pid = os.getpid()
+        return cls(socket.gethostname(), pid, process_start(pid), pid_namespace())
+
+    @classmethod
+    def parse(cls, text: str) -> Owner:
+        """Raises ValueError when `text` is no owner record."""
+        try:
+            data = json.loads(text)
+            started, namespace = data.get("started"), data.get("namespace")
+            return cls(str(data["host"]), int(data["pid"]), None if started is None else int(started),
+                       None if namespace is None else str(namespace))
+        except (KeyError, TypeError, AttributeError) as exc:
+            raise ValueError(f"not an owner record: {exc}") from None
+
+
+def owner_alive(owner: Owner, heartbeat: float) -> bool:
+    """Whether the writer of a record last refreshed at `heartbeat` (its mtime) may still run.
+
+    Where its pid means something (this host, boot and pid namespace): while that pid runs with
+    the recorded start time. Elsewhere a pid says nothing: while the heartbeat is younger than
+    `lock_ttl()`."""
+    here = pid_namespace()
+    if owner.host != socket.gethostname() or (owner.namespace and here and owner.namespace != here):
+        return time.time() - heartbeat < lock_ttl()
+    if not pid_alive(owner.pid):
         return False
-    return pid_alive(pid)
+    started = process_start(owner.pid)
+    return owner.started is None or started is None or started == owner.started  # unknown: alive
+
+
+def _writer_alive(record: Path, token: str) -> bool:
+    """Whether the writer of `.tmp-TOKEN` may still run, from its owner record `record`."""
+    try:
+        heartbeat = record.stat().st_mtime
+    except FileNotFoundError:
+        # no record: a folder made by hand, or by a version before owner records, on this host
+        try:
+            return pid_alive(int(token.rsplit("-", 2)[-2]))
+        except (ValueError, IndexError):
+            return False
+    except OSError:
+        return True  # cannot tell: leave it
+    try:
+        return owner_alive(Owner.parse(record.read_text()), heartbeat)
+    except (OSError, ValueError):
+        return time.time() - heartbeat < lock_ttl()  # being written, or torn: trust it for a while
+
+
+def _gc_record(record: Path, dry_run: bool) -> bool:
+    if _writer_alive(record, record.name[len(_OWNER_PREFIX):]):
+        return False
+    if not dry_run:
+        with contextlib.suppress(OSError):
+            record.unlink()
+    return True
+
+
+def _write_owner(record: Path) -> None:
+    # one write: a SIGKILL can leave the record empty (created, not written), never half written;
+    # gc trusts an empty one, whose writer it cannot judge, for lock_ttl()
+    fd = os.open(record, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    try:
+        os.write(fd, json.dumps(asdict(Owner.me()), sort_keys=True).encode())
+    finally:
+        os.close(fd)
 
 
 def pid_alive(pid: int) -> bool:
@@ -382,3 +730,69 @@ def pid_alive(pid: int) -> bool:
     except (PermissionError, OverflowError, ValueError):
         return True  # someone else's process, or a number that is no pid: leave its files alone
     return True
+
+
+def process_start(pid: int) -> int | None:
+    """When the process started, in clock ticks after boot (/proc/PID/stat, field 22); None where
+    that cannot be read (no such process, not Linux)."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+        return int(text.rsplit(")", 1)[1].split()[19])  # after the command name, which may hold spaces
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+@functools.cache
+def pid_namespace() -> str | None:
+    """This machine's boot and pid namespace, where the pids of this process's host are numbered."""
+    try:
+        return f"{Path('/proc/sys/kernel/random/boot_id').read_text().strip()}/{os.readlink('/proc/self/ns/pid')}"
+    except OSError:
+        return None
+
+
+class _Heartbeat:
+    """Refreshes the mtime of this process's owner records every tenth of `lock_ttl()`, from a
+    daemon thread that runs while there are records: gc on another host, where our pid means
+    nothing, takes a fresh record for a live writer."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._records: set[Path] = set()
+        self._thread: threading.Thread | None = None
+
+    def add(self, record: Path) -> None:
+        interval = lock_ttl() / 10  # read here: a bad $INAF_CACHE_LOCK_TTL fails the run, not the thread
+        with self._lock:
+            self._records.add(record)
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._beat, args=(interval,), name="inaf-cache-heartbeat", daemon=True)
+                self._thread.start()
+
+    def discard(self, record: Path) -> None:
+        with self._lock:
+            self._records.discard(record)
+
+    def _beat(self, interval: float) -> None:
+        while True:
+            time.sleep(interval)
+            with self._lock:
+                if not self._records:
+                    self._thread = None
+                    return
+                records = list(self._records)
+            for record in records:
+                with contextlib.suppress(OSError):
+                    os.utime(record)
+
+
+_HEARTBEAT = _Heartbeat()
+
+
+def _after_fork_in_child() -> None:
+    # A forked child has neither the parent's threads nor its locks: nothing to beat for, nothing held.
+    global _HEARTBEAT, _HELD
+    _HEARTBEAT, _HELD = _Heartbeat(), _Held()
+
+
+os.register_at_fork(after_in_child=_after_fork_in_child)

@@ -305,7 +305,7 @@ class EntryWriter:
         if self._table is not None:
             self._table.abort()
 
-    def commit(self, seconds: float) -> CacheEntry:
+    def commit(self, seconds: float, wait_seconds: float = 0.0) -> CacheEntry:
         writer = self.table()
         writer.close()
         files = {}
@@ -318,7 +318,8 @@ class EntryWriter:
             "rows": writer.rows,
             "files": files,
             "meta": self.meta,
-            "seconds": round(seconds, 6),
+            "seconds": round(seconds, 6),  # the stage's own compute time
+            "wait_seconds": round(wait_seconds, 6),  # blocked on a streamed partner meanwhile
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "inaf_batch": __version__,
         }

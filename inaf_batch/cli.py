@@ -59,7 +59,10 @@ def tqdm_progress(items: Iterable[Any], total: int, label: str) -> Iterator[Any]
 
 def _print_record(record: Any) -> None:
     state = "cached  " if record.cached else "computed"
-    click.echo(f"  {record.name:<9} {state} {record.rows:>6} rows {record.seconds:8.2f} s  {record.key[:12]}", err=True)
+    timing = f"{record.seconds:8.2f} s"
+    if not record.cached and record.wait_seconds > 0.005:  # streamed: its own work, then the wait
+        timing = f"{record.compute_seconds:8.2f} s (+{record.wait_seconds:.2f} s waiting on its streamed partner)"
+    click.echo(f"  {record.name:<9} {state} {record.rows:>6} rows {timing}  {record.key[:12]}", err=True)
 
 
 def print_summary(result: Any) -> None:

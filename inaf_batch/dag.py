@@ -95,6 +95,7 @@ class StageRecord:
     seconds: float
     rows: int
     compute_seconds: float  # what computing it took when it was computed, cached or not now
+    wait_seconds: float = 0.0  # of its wall time then, what it spent blocked on a streamed partner
 
 
 @dataclass(frozen=True)
@@ -241,6 +242,7 @@ def run(
             seconds=round(time.perf_counter() - started if seconds is None else seconds, 6),
             rows=entry.rows,
             compute_seconds=float(entry.manifest.get("seconds", 0.0)),
+            wait_seconds=float(entry.manifest.get("wait_seconds", 0.0)),
         )
         records.append(record)
         if on_stage is not None:
@@ -261,7 +263,8 @@ def run(
                 with store.lock(partner.stage.name, partner.key):
                     if reuse(partner) is None:
                         upstream, downstream = _compute_streamed(item, partner, entries, source, store, progress)
-                        done(item, upstream, False, started, seconds=float(upstream.manifest["seconds"]))
+                        upstream_wall = float(upstream.manifest["seconds"]) + float(upstream.manifest["wait_seconds"])
+                        done(item, upstream, False, started, seconds=upstream_wall)
                         done(partner, downstream, False, started)
                         position += 2
                         continue
@@ -277,10 +280,11 @@ def _compute(
     store: CacheStore,
     progress: ProgressFn,
     listener: Callable[[Any], None] | None = None,
-    overlapped: Callable[[], float] = lambda: 0.0,
+    waited: Callable[[], float] = lambda: 0.0,
 ) -> CacheEntry:
-    """Run one stage into a new entry. The manifest's seconds are what the stage added to the
-    run: `overlapped()` gives the part of its wall time spent alongside a streamed input."""
+    """Run one stage into a new entry. The manifest's `seconds` are the stage's own compute time:
+    its wall time less `waited()`, the part it spent blocked on a streamed partner (a reader
+    waiting for rows, a writer waiting for its reader to take them), which is `wait_seconds`."""
     stage = item.stage
     started = time.perf_counter()
     with store.writer(stage.name, item.key, stage.table_schema) as writer:
@@ -293,7 +297,8 @@ def _compute(
             progress=progress,
         )
         stage.compute(context)
-        return writer.commit(seconds=max(0.0, time.perf_counter() - started - overlapped()))
+        wait = min(waited(), time.perf_counter() - started)
+        return writer.commit(seconds=max(0.0, time.perf_counter() - started - wait), wait_seconds=wait)
 
 
 def _compute_streamed(
@@ -306,16 +311,13 @@ def _compute_streamed(
 ) -> tuple[CacheEntry, CacheEntry]:
     """The upstream stage on a thread, its reader here on the row groups as they are written."""
     streamed = StreamedInput(upstream.stage.name, rows=len(source.frame_ids))
-    future, pool = run_upstream(lambda: _compute(upstream, entries, source, store, no_progress, listener=streamed.publish), streamed)
+    future, pool = run_upstream(
+        lambda: _compute(upstream, entries, source, store, no_progress, listener=streamed.publish, waited=lambda: streamed.writer_waited_s),
+        streamed,
+    )
     inputs: dict[str, Any] = {**entries, upstream.stage.name: streamed}
-
-    def upstream_seconds() -> float:
-        # The reader sees the end of the stream only once the writer has committed, so the
-        # upstream's whole time overlaps the reader's.
-        return float(future.result().manifest["seconds"]) if future.done() and not future.exception() else 0.0
-
     try:
-        downstream_entry = _compute(downstream, inputs, source, store, progress, overlapped=upstream_seconds)
+        downstream_entry = _compute(downstream, inputs, source, store, progress, waited=lambda: streamed.reader_waited_s)
     except BaseException:
         join_upstream(future, pool, streamed, downstream_failed=True)  # the upstream's own error wins
         raise

@@ -101,7 +101,11 @@ def export_run(
     _prepare(out)
     manifest: dict[str, Any] = {
         **context,
-        "stages": [{"name": r.name, "key": r.key, "cached": r.cached, "seconds": r.seconds, "rows": r.rows} for r in records],
+        "stages": [
+            {"name": r.name, "key": r.key, "cached": r.cached, "seconds": r.seconds, "rows": r.rows,
+             "compute_seconds": r.compute_seconds, "wait_seconds": r.wait_seconds}
+            for r in records
+        ],
         "versions": versions(),
     }
     scans = entries.get("ingest")

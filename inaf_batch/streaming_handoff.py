@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import queue
 import threading
+import time
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
@@ -26,6 +27,11 @@ class StreamedInput:
         self.rows = rows  # the rows the upstream stage will write (for progress bars)
         self._queue: queue.Queue = queue.Queue(maxsize=depth)
         self._closed = threading.Event()
+        # Seconds each side spent blocked on the other, so that each stage's manifest gives its own
+        # compute time: the writer waiting for the reader to take a row group, the reader waiting
+        # for the next one. Each is written by one thread only.
+        self.writer_waited_s = 0.0
+        self.reader_waited_s = 0.0
 
     @property
     def meta(self) -> dict[str, Any]:
@@ -39,12 +45,16 @@ class StreamedInput:
         self._put(_END if error is None else error)
 
     def _put(self, item: object) -> None:
-        while not self._closed.is_set():  # a closed stream drops what comes: no reader is left
-            try:
-                self._queue.put(item, timeout=0.1)
-                return
-            except queue.Full:
-                continue
+        started = time.perf_counter()
+        try:
+            while not self._closed.is_set():  # a closed stream drops what comes: no reader is left
+                try:
+                    self._queue.put(item, timeout=0.1)
+                    return
+                except queue.Full:
+                    continue
+        finally:
+            self.writer_waited_s += time.perf_counter() - started
 
     def close(self) -> None:
         """The reader is gone: stop blocking the writer, which still commits its entry."""
@@ -52,7 +62,9 @@ class StreamedInput:
 
     def iter_batches(self, columns: list[str] | None = None, batch_size: int = 8) -> Iterator[pa.RecordBatch]:
         while True:
+            started = time.perf_counter()
             item = self._queue.get()
+            self.reader_waited_s += time.perf_counter() - started
             if item is _END:
                 return
             if isinstance(item, BaseException):

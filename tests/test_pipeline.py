@@ -99,6 +99,23 @@ def test_streamed_and_sequential_runs_write_the_same_bytes(kitti_copy, tmp_path)
         assert (tmp_path / "ca" / a.name / a.key / "table.parquet").read_bytes() == (tmp_path / "cb" / b.name / b.key / "table.parquet").read_bytes()
 
 
+def test_a_streamed_pair_reports_its_own_compute_and_its_wait_apart(kitti_copy, tmp_path):
+    """icp_qe reading ingest's row groups as they are written waits for at least the first one;
+    that wait is reported beside its compute time, not inside it, and each adds up to its wall."""
+    root = kitti_copy(FRAMES)
+    result = _run(root, tmp_path, overrides=["ingest.row_group_scans=1"])
+    stages = {s["name"]: s for s in json.loads((tmp_path / "out" / "manifest.json").read_text())["stages"]}
+    ingest, icp = stages["ingest"], stages["icp_qe"]
+    assert icp["wait_seconds"] > 0 and ingest["wait_seconds"] >= 0
+    for stage in (ingest, icp):
+        assert stage["compute_seconds"] + stage["wait_seconds"] <= stage["seconds"] + 1e-3
+        assert stage["compute_seconds"] > 0
+    assert stages["odometry"]["wait_seconds"] == 0  # not streamed
+    cached = {r.name: r for r in _run(root, tmp_path, overrides=["ingest.row_group_scans=1"]).records}
+    assert cached["icp_qe"].cached and cached["icp_qe"].wait_seconds == icp["wait_seconds"]  # as it was computed
+    assert {r.name for r in result.records} == set(stages)
+
+
 def test_non_finite_points_are_dropped_and_counted(kitti_copy, tmp_path):
     root = kitti_copy(3)
     scan = root / "sequences/00/velodyne/000001.bin"

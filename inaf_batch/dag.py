@@ -96,6 +96,7 @@ class StageRecord:
     rows: int
     compute_seconds: float  # what computing it took when it was computed, cached or not now
     wait_seconds: float = 0.0  # of its wall time then, what it spent blocked on a streamed partner
+    peak_rss_mib: float | None = None  # the process's peak resident set when it was done in this run
 
 
 @dataclass(frozen=True)
@@ -188,6 +189,20 @@ def plan(
     return planned
 
 
+def peak_rss_mib() -> float | None:
+    """The process's peak resident set so far (VmHWM), MiB; None where /proc does not say. Read
+    after each stage, without resetting it (that would also reset what a parent's wait4 reports),
+    so the stage whose record first shows a higher figure is the one that raised the peak."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as status:
+            for line in status:
+                if line.startswith("VmHWM:"):
+                    return round(int(line.split()[1]) / 1024.0, 1)
+    except OSError:
+        return None
+    return None
+
+
 def stage_code_digest(stage: Stage, source: Source) -> str:
     """The digest of the code that computes the stage: its module and every project module it
     imports; for a stage that reads the source, the source reader's too."""
@@ -243,6 +258,7 @@ def run(
             rows=entry.rows,
             compute_seconds=float(entry.manifest.get("seconds", 0.0)),
             wait_seconds=float(entry.manifest.get("wait_seconds", 0.0)),
+            peak_rss_mib=peak_rss_mib(),
         )
         records.append(record)
         if on_stage is not None:

@@ -103,7 +103,7 @@ def export_run(
         **context,
         "stages": [
             {"name": r.name, "key": r.key, "cached": r.cached, "seconds": r.seconds, "rows": r.rows,
-             "compute_seconds": r.compute_seconds, "wait_seconds": r.wait_seconds}
+             "compute_seconds": r.compute_seconds, "wait_seconds": r.wait_seconds, "peak_rss_mib": r.peak_rss_mib}
             for r in records
         ],
         "versions": versions(),

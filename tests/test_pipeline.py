@@ -111,6 +111,8 @@ def test_a_streamed_pair_reports_its_own_compute_and_its_wait_apart(kitti_copy, 
         assert stage["compute_seconds"] + stage["wait_seconds"] <= stage["seconds"] + 1e-3
         assert stage["compute_seconds"] > 0
     assert stages["odometry"]["wait_seconds"] == 0  # not streamed
+    peaks = [stages[name]["peak_rss_mib"] for name in ("ingest", "icp_qe", "odometry", "metrics")]
+    assert peaks[0] > 50 and peaks == sorted(peaks)  # the high-water mark as each stage ended
     cached = {r.name: r for r in _run(root, tmp_path, overrides=["ingest.row_group_scans=1"]).records}
     assert cached["icp_qe"].cached and cached["icp_qe"].wait_seconds == icp["wait_seconds"]  # as it was computed
     assert {r.name for r in result.records} == set(stages)

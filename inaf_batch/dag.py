@@ -8,6 +8,8 @@ and the ones after it, and nothing before.
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import dataclasses
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -189,6 +191,23 @@ def plan(
     return planned
 
 
+def release_free_memory() -> None:
+    """Hands the heap that a finished stage freed back to the system (glibc's malloc_trim): a
+    stage's buffers fragment the heap, and without it each stage starts from the last one's
+    high-water mark, so the run's peak grows with the number of stages and the drive's length."""
+    global _MALLOC_TRIM
+    if _MALLOC_TRIM is None:
+        try:
+            _MALLOC_TRIM = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
+        except (OSError, AttributeError):
+            _MALLOC_TRIM = False
+    if _MALLOC_TRIM:
+        _MALLOC_TRIM(0)
+
+
+_MALLOC_TRIM: Any = None
+
+
 def peak_rss_mib() -> float | None:
     """The process's peak resident set so far (VmHWM), MiB; None where /proc does not say. Read
     after each stage, without resetting it (that would also reset what a parent's wait4 reports),
@@ -250,6 +269,8 @@ def run(
 
     def done(item: PlannedStage, entry: CacheEntry, cached: bool, started: float, seconds: float | None = None) -> None:
         entries[item.stage.name] = entry
+        if not cached:
+            release_free_memory()
         record = StageRecord(
             name=item.stage.name,
             key=item.key,

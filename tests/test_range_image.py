@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from inaf_batch.geometry.range_image import CHANNELS, RangeImageConfig, project, stack_pair, valid_mask
+from inaf_batch.geometry.range_image import CHANNELS, RangeImageConfig, project, project_columns, stack_pair, valid_mask
 from inaf_batch.sources.kitti import read_bin
 
 VELODYNE = Path(__file__).parent / "data" / "kitti_real_00_f01-10" / "sequences" / "00" / "velodyne"
@@ -72,6 +72,76 @@ def test_stack_pair_puts_previous_first(real_scans):
     assert np.array_equal(pair[:8], previous) and np.array_equal(pair[8:], current)
     with pytest.raises(ValueError, match="one size"):
         stack_pair(previous, current[:, :10])
+
+
+def reference_project(points: np.ndarray, config: RangeImageConfig, max_range_jump: float = 0.3) -> np.ndarray:
+    """The projection written plainly, as it first shipped: a stable sort picks each pixel's
+    nearest point, and np.roll, np.cross and einsum make the normals."""
+    points = np.asarray(points, dtype=np.float32)
+    h, w = config.height, config.width
+    ranges = np.sqrt(np.einsum("ij,ij->i", points[:, :3], points[:, :3]))
+    inside = (ranges >= config.min_range) & (ranges <= config.max_range) & (ranges > 0) & np.isfinite(points[:, 3])
+    points, ranges = points[inside], ranges[inside]
+    up, down = math.radians(config.fov_up_deg), math.radians(config.fov_down_deg)
+    rows = np.floor((up - np.arcsin(np.clip(points[:, 2] / ranges, -1.0, 1.0))) * (h / (up - down))).astype(np.int64)
+    cols = np.clip(np.floor((0.5 - np.arctan2(points[:, 1], points[:, 0]) * (0.5 / math.pi)) * w).astype(np.int64), 0, w - 1)
+    in_fov = (rows >= 0) & (rows < h)
+    points, ranges, pixels = points[in_fov], ranges[in_fov], rows[in_fov] * w + cols[in_fov]
+    order = np.lexsort((ranges, pixels))  # by pixel, then range; stable, so a tie keeps the earlier point
+    nearest = order[np.r_[True, pixels[order][1:] != pixels[order][:-1]]]
+    image = np.zeros((len(CHANNELS), h * w), dtype=np.float32)
+    image[:4, pixels[nearest]] = points[nearest].T
+    image[-1, pixels[nearest]] = ranges[nearest]
+    image = image.reshape(len(CHANNELS), h, w)
+    image[NORMAL] = reference_normals(image[:3], image[-1], max_range_jump)
+    return image
+
+
+def reference_normals(xyz: np.ndarray, ranges: np.ndarray, max_range_jump: float) -> np.ndarray:
+    valid = ranges > 0
+
+    def neighbour(a: np.ndarray, step: int, axis: int) -> np.ndarray:
+        """a at row v + step (zero past the first and last rows) or at column u + step mod W."""
+        if axis == 1:
+            return np.roll(a, -step, axis=-1)
+        out = np.zeros_like(a)
+        if step > 0:
+            out[..., :-1, :] = a[..., 1:, :]
+        else:
+            out[..., 1:, :] = a[..., :-1, :]
+        return out
+
+    def difference(axis: int) -> tuple[np.ndarray, np.ndarray]:
+        ends = []
+        for step in (1, -1):
+            n_range = neighbour(ranges, step, axis)
+            counts = valid & (n_range > 0) & (np.abs(n_range - ranges) <= max_range_jump * ranges)
+            ends.append((np.where(counts, neighbour(xyz, step, axis), xyz), counts))
+        return ends[0][0] - ends[1][0], ends[0][1] | ends[1][1]
+
+    (d_vertical, has_vertical), (d_horizontal, has_horizontal) = difference(0), difference(1)
+    normals = np.cross(d_vertical, d_horizontal, axis=0)
+    length = np.sqrt(np.einsum("ihw,ihw->hw", normals, normals))
+    scale = np.sqrt(np.einsum("ihw,ihw->hw", d_vertical, d_vertical) * np.einsum("ihw,ihw->hw", d_horizontal, d_horizontal))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        normals = np.where(valid & has_vertical & has_horizontal & (length > 1e-6 * scale), normals / length, 0.0)
+    return np.where(np.einsum("ihw,ihw->hw", normals, xyz) > 0, -normals, normals)
+
+
+@pytest.mark.parametrize("config", [CONFIG, RangeImageConfig(height=64, width=360)], ids=["64x720", "64x360 (shipped pipelines)"])
+def test_fast_projection_has_the_reference_bits(real_scans, config):
+    # Bit for bit, not approximately: cached images and the trained models depend on them.
+    scan = real_scans[0]
+    shuffled = scan[np.random.default_rng(0).permutation(len(scan))]  # another order: other ties, other sort work
+    echoes = scan[::7].copy()
+    echoes[:, 3] += 0.5
+    duplicated = np.concatenate([scan, echoes])  # range ties: the earlier point, its own intensity, must win
+    for points in (scan, shuffled, duplicated):
+        expected = reference_project(points, config)
+        image = project(points, config)
+        assert image.dtype == np.float32 and image.tobytes() == expected.tobytes()
+        columns = [np.ascontiguousarray(c) for c in points.T]
+        assert project_columns(*columns, config).tobytes() == expected.tobytes()
 
 
 def test_nearest_point_wins_a_shared_pixel():

@@ -23,6 +23,8 @@ from inaf_batch.registration.alignment import (
     alignment_errors_torch,
     estimate_normals,
     find_correspondences,
+    index_cloud,
+    subsample_indices,
 )
 from inaf_batch.sources.kitti import read_bin
 
@@ -166,6 +168,45 @@ def test_estimate_normals_on_a_plane_face_the_sensor():
     pts = _plane_points(np.random.default_rng(3), 300, [0, 0, -1.7], [1, 0, 0], [0, 1, 0], (-5, 5), (-5, 5))
     n = estimate_normals(pts, 10)
     np.testing.assert_allclose(n, np.tile([0.0, 0.0, 1.0], (300, 1)), atol=1e-9)
+
+
+def test_indexed_clouds_give_the_same_correspondences_as_arrays():
+    """The stage reuses each scan's tree for two pairs: that must not change a single bit."""
+    src = _ground_and_wall(np.random.default_rng(4))
+    tgt = _moved(src, TRUE_POSE)[::-1].copy()  # reversed: mixing up the two trees would show
+    config = AlignmentConfig(points=700)
+    a = find_correspondences(src, tgt, TRUE_POSE, config)
+    b = find_correspondences(index_cloud(src), index_cloud(tgt), TRUE_POSE, config)
+    for name in ("source", "target", "target_normals", "source_normals"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert a.overlap == b.overlap
+
+
+def test_stage_clouds_are_the_subsample_of_iter_points(tmp_path):
+    """The stage gathers its subsample from the value arrays, batch by batch: the same points, bit
+    for bit, as the full scan from ``iter_points`` indexed by the seeded subsample."""
+    from inaf_batch.cache import CacheStore
+    from inaf_batch.schemas import load_schema
+    from inaf_batch.sources.base import Scan
+    from inaf_batch.stages.alignment import _indexed_clouds
+    from inaf_batch.stages.ingest import scans_batch
+    from inaf_batch.stages.tables import iter_points
+
+    rng, count = np.random.default_rng(5), 300
+    sizes = [1000, 120, 301, 2000, 300, 5, 999, 1500, 640, 2500, 450]  # above, at and below count
+    with CacheStore(tmp_path).writer("ingest", "k1", load_schema("scans")) as writer:
+        table = writer.table(row_group_rows=3)  # a batch of 8 rows spans row groups
+        for frame, n in enumerate(sizes):
+            points = rng.normal(scale=20.0, size=(n, 4)).astype(np.float32)
+            table.write(scans_batch([Scan(frame, 0.1 * frame, points, None)], [None]))
+        entry = writer.commit(seconds=0.0)
+    got = list(_indexed_clouds(entry, count, seed=3))
+    assert len(got) == len(sizes)
+    for (frame, stamp, cloud), (frame0, stamp0, points, _) in zip(got, iter_points(entry)):
+        expected = index_cloud(points[subsample_indices(len(points), count, 3), :3]).points
+        assert (frame, stamp) == (frame0, stamp0)
+        assert cloud.points.dtype == np.float64 and np.array_equal(cloud.points, expected)
+        assert cloud.tree.n == len(expected)
 
 
 # ----------------------------------------------------------------------------- real KITTI pair

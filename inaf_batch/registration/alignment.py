@@ -31,6 +31,8 @@ Cost, measured on KITTI 00 frames 1 -> 0 (~121k / ~122k points, 2048 source
 points, k = 10, one thread, 2 shared cores): ``find_correspondences`` takes
 about 75 ms, nearly all of it building the two KD-trees (target and source);
 the losses themselves take ~0.1 ms (numpy) and ~0.7 ms (torch, with backward).
+Along a drive each scan is the source of one pair and the target of the next,
+so pass :class:`IndexedCloud` s (:func:`index_cloud`) to build its tree once.
 """
 
 from __future__ import annotations
@@ -47,12 +49,14 @@ __all__ = [
     "ERROR_NAMES",
     "AlignmentConfig",
     "Correspondences",
+    "IndexedCloud",
     "TooFewCorrespondences",
     "alignment_energy",
     "alignment_errors",
     "alignment_errors_torch",
     "estimate_normals",
     "find_correspondences",
+    "index_cloud",
     "subsample_indices",
 ]
 
@@ -128,19 +132,39 @@ def subsample_indices(n: int, count: int, seed: int) -> np.ndarray:
     return np.sort(np.random.default_rng(seed).choice(n, size=count, replace=False))
 
 
+@dataclass(frozen=True, eq=False)
+class IndexedCloud:
+    """A cloud's finite xyz (float64) with its KD-tree, built once for every pair it takes part in."""
+
+    points: np.ndarray  # (N, 3)
+    tree: cKDTree
+
+
+def index_cloud(points: np.ndarray | IndexedCloud) -> IndexedCloud:
+    """``points`` (N, 3+) as an :class:`IndexedCloud`; one already indexed is returned as it is."""
+    if isinstance(points, IndexedCloud):
+        return points
+    xyz = _xyz(points)
+    return IndexedCloud(points=xyz, tree=cKDTree(xyz))
+
+
 def find_correspondences(
-    source: np.ndarray, target: np.ndarray, guess: np.ndarray, config: AlignmentConfig = AlignmentConfig()
+    source: np.ndarray | IndexedCloud,
+    target: np.ndarray | IndexedCloud,
+    guess: np.ndarray,
+    config: AlignmentConfig = AlignmentConfig(),
 ) -> Correspondences:
     """Nearest target point of each subsampled source point under ``guess`` (source -> target), gated.
 
+    ``source`` and ``target`` are (N, 3+) arrays or clouds from :func:`index_cloud`, whose trees
+    are reused (the results are the same either way).
     Raises :class:`TooFewCorrespondences` below ``config.min_correspondences`` pairs.
     """
-    src, tgt = _xyz(source), _xyz(target)
+    src, tgt = index_cloud(source), index_cloud(target)
     guess = np.asarray(guess, dtype=np.float64)
     R, t = guess[:3, :3], guess[:3, 3]
-    sub = src[subsample_indices(src.shape[0], config.points, config.seed)]
-    target_tree = cKDTree(tgt)
-    dist, idx = target_tree.query(sub @ R.T + t, k=1, distance_upper_bound=config.max_distance, workers=1)
+    sub = src.points[subsample_indices(src.points.shape[0], config.points, config.seed)]
+    dist, idx = tgt.tree.query(sub @ R.T + t, k=1, distance_upper_bound=config.max_distance, workers=1)
     keep = np.isfinite(dist)
     overlap = float(keep.mean()) if sub.shape[0] else 0.0
     if keep.sum() < config.min_correspondences:
@@ -148,10 +172,10 @@ def find_correspondences(
             f"{int(keep.sum())} of {sub.shape[0]} source points within {config.max_distance} m "
             f"(need {config.min_correspondences})"
         )
-    p, q = sub[keep], tgt[idx[keep]]
+    p, q = sub[keep], tgt.points[idx[keep]]
     k = config.normal_neighbours
-    n_q = _pca_normals(target_tree, tgt, q, k)
-    n_p = _pca_normals(cKDTree(src), src, p, k)
+    n_q = _pca_normals(tgt.tree, tgt.points, q, k)
+    n_p = _pca_normals(src.tree, src.points, p, k)
     disagree = np.einsum("mi,mi->m", n_p @ R.T, n_q) < 0.0
     n_p[disagree] *= -1.0
     return Correspondences(source=p, target=q, target_normals=n_q, source_normals=n_p, overlap=overlap)

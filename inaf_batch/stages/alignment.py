@@ -5,15 +5,21 @@ adapting online, re-evaluates them at its own predicted pose."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow as pa
 
+from inaf_batch.cache import CacheEntry
 from inaf_batch.dag import Stage, StageContext, register
 from inaf_batch.prefetch import prefetch
 from inaf_batch.schemas import load_schema
-from inaf_batch.stages.tables import fixed_column, iter_points, optional_list_column, poses_column
+from inaf_batch.stages.tables import fixed_column, optional_list_column, poses_column
+
+if TYPE_CHECKING:  # the module imports torch: loaded only when the stage runs
+    from inaf_batch.registration.alignment import IndexedCloud
 
 # the errors when no correspondence set could be drawn: the gate's largest inputs
 NO_PAIRS_ERRORS = (1.0, 1.0, 4.0)
@@ -22,7 +28,7 @@ NO_PAIRS_ERRORS = (1.0, 1.0, 4.0)
 @dataclass(frozen=True)
 class AlignmentStageConfig:
     pairs: int = 512  # correspondences kept per scan pair
-    cloud_points: int = 10_000  # each scan subsampled to this before the KD-trees (speed: 8 ms a pair)
+    cloud_points: int = 10_000  # each scan subsampled to this before its KD-tree (~10 ms CPU a scan, reading included)
     max_distance: float = 1.0  # m, correspondence gate at the ICP estimate
     normal_neighbours: int = 10
     min_pairs: int = 50
@@ -34,8 +40,7 @@ class AlignmentStageConfig:
 
 
 def compute(ctx: StageContext) -> None:
-    from inaf_batch.registration.alignment import (AlignmentConfig, TooFewCorrespondences, alignment_errors, find_correspondences,
-                                                   subsample_indices)
+    from inaf_batch.registration.alignment import AlignmentConfig, TooFewCorrespondences, alignment_errors, find_correspondences
 
     config: AlignmentStageConfig = ctx.config
     relatives = poses_column(ctx.inputs["icp_qe"].read_table(columns=["relative"]), "relative")
@@ -44,8 +49,8 @@ def compute(ctx: StageContext) -> None:
                              min_correspondences=config.min_pairs, seed=config.seed)
     frames, stamps, errors, overlaps, pairs = [], [], [], [], []
     previous = None
-    for index, (frame, stamp, points, _) in enumerate(ctx.progress(prefetch(iter_points(scans), depth=2), scans.rows, "alignment")):
-        cloud = points[subsample_indices(len(points), config.cloud_points, config.seed), :3]
+    clouds = prefetch(_indexed_clouds(scans, config.cloud_points, config.seed), depth=2)
+    for index, (frame, stamp, cloud) in enumerate(ctx.progress(clouds, scans.rows, "alignment")):
         e, overlap, kept = NO_PAIRS_ERRORS, 0.0, None
         if previous is not None:
             try:
@@ -59,8 +64,26 @@ def compute(ctx: StageContext) -> None:
         errors.append(e)
         overlaps.append(overlap)
         pairs.append(kept)
-        previous = cloud
+        previous = cloud  # its tree serves as the next pair's target
     ctx.output.write_table(_table(frames, stamps, np.asarray(errors, dtype=np.float64), overlaps, pairs))
+
+
+def _indexed_clouds(scans: CacheEntry, count: int, seed: int) -> Iterator[tuple[int, float, IndexedCloud]]:
+    """(frame, stamp, the scan's seeded ``count``-point subsample with its KD-tree) per scan.
+
+    The same points as ``iter_points`` then ``points[subsample_indices(...), :3]``, but gathered
+    straight from the x, y, z value arrays: stacking all ~120k points of a scan first cost
+    more than the gather.  Run in the prefetch thread, so the tree is built there as well.
+    """
+    from inaf_batch.registration.alignment import index_cloud, subsample_indices
+
+    for batch in scans.iter_batches(columns=["frame", "stamp", "x", "y", "z"]):
+        offsets = batch.column("x").offsets.to_numpy()
+        xyz = [batch.column(name).flatten().to_numpy(zero_copy_only=False) for name in ("x", "y", "z")]
+        for row, (frame, stamp) in enumerate(zip(batch.column("frame").to_pylist(), batch.column("stamp").to_pylist())):
+            start, stop = offsets[row] - offsets[0], offsets[row + 1] - offsets[0]
+            take = start + subsample_indices(int(stop - start), count, seed)
+            yield int(frame), float(stamp), index_cloud(np.stack([values[take] for values in xyz], axis=1))
 
 
 def _table(frames: list[int], stamps: list[float], errors: np.ndarray, overlaps: list[float], pairs: list[np.ndarray | None]) -> pa.Table:

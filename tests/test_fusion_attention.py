@@ -255,3 +255,85 @@ def test_parameter_counts_of_the_fusions():
     tokens = 2 * (64 * 64 + 64) + 2 * 64
     mha = 3 * 64 * 64 + 3 * 64 + 64 * 64 + 64
     assert counts["attention"] == tokens + mha + 2 * 64 + counts["direct"]
+
+
+# --------------------------------------------------------------------------- online adaptation
+
+
+def _adapting_drive(n: int = 12, m: int = 40):
+    """A small INAF model whose head reacts to the gate, and n pairs with synthetic feedback."""
+    import numpy as np
+
+    from inaf_batch.nn.bundle import LearnedOdometry
+    from inaf_batch.registration.alignment import Correspondences
+
+    torch.manual_seed(0)
+    cfg = small_config(fusion="inaf")
+    model = LearnedOdometry(cfg, OdometryNet(cfg)).eval()
+    with torch.no_grad():
+        model.net.head.out.weight.normal_(0.0, 0.3)
+    rng = np.random.default_rng(0)
+    base = np.tile(np.eye(4), (n, 1, 1))
+    base[:, 0, 3] = 1.0 + 0.05 * rng.normal(size=n)
+    normals = rng.normal(size=(m, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    feedback = []
+    for t in range(n):
+        source = rng.normal(size=(m, 3)) * 5
+        target = source + np.array([1.0, 0.0, 0.0]) + 0.01 * rng.normal(size=(m, 3))
+        pairs = Correspondences(source, target, normals, normals, 0.9)
+        feedback.append((0.9, pairs) if t % 5 else ((0.2, pairs) if t == 5 else (0.0, None)))
+    icp = rng.normal(size=(n, 10)).astype(np.float32)
+    dl = rng.normal(size=(n, 12)).astype(np.float32)
+    errors = np.exp(rng.uniform(-8, 0, size=(n, 3))).astype(np.float32)
+    return model, icp, dl, base, errors, feedback
+
+
+def _adapting_reference(model, icp, dl, base, errors, feedback, config):
+    """The adaptation run plainly: the whole net at every evaluation, then once more for the output."""
+    from inaf_batch.nn.adapt import OnlineAdapter
+    from inaf_batch.registration.alignment import alignment_energy, alignment_errors_torch
+
+    adapter = OnlineAdapter(model.net.fusion.gate_parameters(), config)
+    row = lambda a, t, dtype: torch.as_tensor(a[t : t + 1], dtype=dtype).unsqueeze(0)  # noqa: E731
+    outputs, results, state = [], [], None
+    for t in range(len(base)):
+        args = (row(icp, t, torch.float32), row(dl, t, torch.float32), row(base, t, torch.float64))
+        e = row(errors, t, torch.float32)
+        overlap, pairs = feedback[t]
+
+        def energy(args=args, e=e, pairs=pairs, state=state) -> torch.Tensor:
+            return alignment_energy(alignment_errors_torch(model.net(*args, state, errors=e).relative[0, 0], pairs))
+
+        if pairs is not None:
+            results.append(adapter.adapt(energy, overlap))
+            if results[-1].steps_kept:  # the energy the adapter kept is that of the gate it ends with
+                assert results[-1].energy_after == float(energy().detach())
+        with torch.no_grad():
+            out = model.net(*args, state, errors=e)
+        state = out.state
+        outputs.append(out)
+    adapter.reset()
+    return outputs, results
+
+
+def test_predict_adapting_matches_the_whole_net_at_every_evaluation_bit_for_bit():
+    """Computing the gate's inputs once per pair and reusing the adapter's evaluation as the
+    pair's prediction changes nothing: the same bits as running the whole net each time."""
+    import numpy as np
+
+    from inaf_batch.nn.adapt import AdaptConfig
+    from inaf_batch.nn.bundle import predict_adapting
+
+    model, icp, dl, base, errors, feedback = _adapting_drive()
+    trained = [p.detach().clone() for p in model.net.fusion.gate_parameters()]
+    config = AdaptConfig(steps=3, step=1.0, max_drift=5.0, pull=0.0)  # kept, halved and failed steps, all three
+    prediction, summary = predict_adapting(model, icp, dl, base, errors, feedback, config)
+    assert all(torch.equal(p, q) for p, q in zip(model.net.fusion.gate_parameters(), trained))  # restored
+    outputs, results = _adapting_reference(model, icp, dl, base, errors, feedback, config)
+    adapted = [r for r in results if not r.skipped]
+    assert summary["adapted"] == len(adapted) < len(base) and summary["steps_kept"] == sum(r.steps_kept for r in adapted) > 0
+    assert summary["mean_energy_after"] == float(np.mean([r.energy_after for r in adapted]))
+    for name in ("relative", "correction", "z", "weights"):
+        expected = torch.cat([getattr(o, name)[0] for o in outputs]).numpy()
+        assert np.array_equal(getattr(prediction, name), expected.astype(getattr(prediction, name).dtype)), name

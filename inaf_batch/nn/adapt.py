@@ -46,6 +46,7 @@ class AdaptResult:
     energy_after: float
     steps_kept: int
     skipped: bool
+    evaluation: int | None = None  # which call of energy() (0 the first) saw the gate the frame ends with
 
 
 class OnlineAdapter:
@@ -64,10 +65,9 @@ class OnlineAdapter:
         """Distance of the gate from its trained weights."""
         return float(torch.sqrt(sum(((p.detach() - a) ** 2).sum() for p, a in zip(self.parameters, self.anchor))))
 
-    def _objective(self, energy: Callable[[], Tensor] | Tensor, scale: float) -> Tensor:
+    def _objective(self, energy: Tensor, scale: float) -> Tensor:
         distance = sum(((p - a) ** 2).sum() for p, a in zip(self.parameters, self.anchor))
-        value = energy if isinstance(energy, Tensor) else energy()
-        return value + self.config.pull * scale * distance / self.config.max_drift**2
+        return energy + self.config.pull * scale * distance / self.config.max_drift**2
 
     def _set(self, values: list[Tensor]) -> None:
         with torch.no_grad():
@@ -83,14 +83,17 @@ class OnlineAdapter:
         return [a + o * (self.config.max_drift / norm) for a, o in zip(self.anchor, offset)]
 
     def adapt(self, energy: Callable[[], Tensor], overlap: float) -> AdaptResult:
-        """``energy()`` recomputes E of the current frame's prediction with the current gate."""
+        """``energy()`` recomputes E of the current frame's prediction with the current gate.
+
+        The result's ``evaluation`` names the call that saw the final gate, so the caller can keep
+        that call's prediction instead of computing it again (the same gate gives the same bits)."""
         config = self.config
         if overlap < config.min_overlap or config.steps == 0:
             return AdaptResult(float("nan"), float("nan"), 0, True)
         with torch.enable_grad():
             start_energy = energy()
             e0 = float(start_energy.detach())
-            current = self._objective(start_energy, e0)
+            current, after, evaluation, calls = self._objective(start_energy, e0), e0, 0, 1
             kept = 0
             for _ in range(config.steps):
                 grads = torch.autograd.grad(current, self.parameters, allow_unused=True)
@@ -102,7 +105,8 @@ class OnlineAdapter:
                 length, improved = config.step, None
                 for _ in range(config.halvings + 1):
                     self._set(self._within_drift([s - (length / norm) * g for s, g in zip(start, grads)]))
-                    candidate = self._objective(energy, e0)
+                    value = energy()
+                    candidate, calls = self._objective(value, e0), calls + 1
                     if float(candidate.detach()) < float(current.detach()):
                         improved = candidate
                         break
@@ -111,8 +115,8 @@ class OnlineAdapter:
                     self._set(start)
                     break
                 current, kept = improved, kept + 1
-            after = float(energy().detach()) if kept else e0
-        return AdaptResult(e0, after, kept, False)
+                after, evaluation = float(value.detach()), calls - 1  # E at the gate kept, not recomputed
+        return AdaptResult(e0, after, kept, False, evaluation)
 
     def reset(self) -> None:
         self._set(self.anchor)

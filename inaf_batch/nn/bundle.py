@@ -6,7 +6,10 @@ the file) is kept apart, so pipelines sharing one trained encoder share its cach
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -17,7 +20,9 @@ from inaf_batch.errors import InputError
 from inaf_batch.geometry.range_image import RangeImageConfig
 from inaf_batch.nn.checkpoint import load_checkpoint, save_checkpoint
 from inaf_batch.nn.encoders import RangeImageEncoder
-from inaf_batch.nn.model import ModelConfig, OdometryNet, build_range_encoder
+from inaf_batch.nn.adapt import AdaptResult, OnlineAdapter
+from inaf_batch.nn.fusion import InafFusion
+from inaf_batch.nn.model import ModelConfig, NetOutput, OdometryNet, build_range_encoder
 
 
 @dataclass
@@ -122,30 +127,29 @@ def predict_adapting(model: LearnedOdometry, icp_features: Any, dl_features: Any
     gate takes a few steps lowering the alignment error of that prediction (correspondences
     ``feedback[t] = (overlap, Correspondences or None)`` held fixed), and the pair is predicted
     again with the adapted gate, which carries on to the next pairs. The trained weights are
-    restored afterwards, so the model object is unchanged."""
+    restored afterwards, so the model object is unchanged.
+
+    The same numbers as running the whole net at every evaluation, for less: what comes before
+    the gate is computed once per pair (:class:`_Pair`), and the pair's prediction is the
+    adapter's own evaluation at the gate it kept."""
     import numpy as np
 
-    from inaf_batch.nn.adapt import OnlineAdapter
-    from inaf_batch.registration.alignment import alignment_energy, alignment_errors_torch
-
     fusion = model.net.fusion
+    if not isinstance(fusion, InafFusion):
+        raise ValueError(f"online adaptation needs the inaf fusion, not {model.config.fusion!r}")
     adapter = OnlineAdapter(list(fusion.gate_parameters()), config)
-    tensor = lambda a, t, dtype: torch.as_tensor(np.array(a[t : t + 1]), dtype=dtype).unsqueeze(0)  # noqa: E731
     outputs, results, state = [], [], None
     try:
         for t in range(len(base)):
-            args = (tensor(icp_features, t, torch.float32), tensor(dl_features, t, torch.float32), tensor(base, t, torch.float64))
-            e = tensor(errors, t, torch.float32)
-            overlap, pairs = feedback[t]
-
-            def energy(args=args, e=e, pairs=pairs) -> torch.Tensor:
-                relative = model.net(*args, state, errors=e).relative[0, 0]
-                return alignment_energy(alignment_errors_torch(relative, pairs))
-
-            if pairs is not None:
-                results.append(adapter.adapt(energy, overlap))
-            with torch.no_grad():
-                out = model.net(*args, state, errors=e)
+            pair = _Pair.of(model, icp_features, dl_features, base, errors, t)
+            overlap, correspondences = feedback[t]
+            out = None
+            if correspondences is not None:
+                out, result = _adapt_pair(model, adapter, pair, state, overlap, correspondences)
+                results.append(result)
+            if out is None:  # not adapted: one plain prediction
+                with torch.no_grad():
+                    out = pair.predict(model, state)
             state = out.state
             outputs.append(out)
     finally:
@@ -165,3 +169,79 @@ def predict_adapting(model: LearnedOdometry, icp_features: Any, dl_features: Any
     weights = None if outputs[0].weights is None else cat("weights").astype(np.float32)
     prediction = Prediction(cat("relative").astype(np.float64), cat("correction").astype(np.float64), cat("z").astype(np.float32), weights)
     return prediction, summary
+
+
+@contextmanager
+def _one_thread() -> Iterator[None]:
+    """For the forward passes: one pair's tiny tensors gain nothing from a second thread, and on a
+    busy machine each of oneDNN's parallel regions (the LSTM's) waits for it, 10 to 20 times the
+    CPU time on 2 shared cores. The forward gives the same bits on any number of threads; the
+    LSTM's backward does not (its input gradient changes in the last bits from 1 thread to 2), so
+    the adapter's gradients run on the caller's threads, as they always did."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+@dataclass(frozen=True)
+class _Pair:
+    """One pair's inputs to the gate and what follows it, as tensors: none depends on the gate,
+    so the adaptation's evaluations share them."""
+
+    theta_icp: torch.Tensor  # (1, 1, icp_dim), the ICP-QE encoder's output
+    theta_dl: torch.Tensor  # (1, 1, dl_dim)
+    errors: torch.Tensor  # (1, 1, error_dim), normalised (e')
+    base: torch.Tensor  # (1, 1, 4, 4) float64
+
+    @classmethod
+    def of(cls, model: LearnedOdometry, icp_features: Any, dl_features: Any, base: Any, errors: Any, t: int) -> "_Pair":
+        import numpy as np
+
+        row = lambda a, dtype: torch.as_tensor(np.array(a[t : t + 1]), dtype=dtype).unsqueeze(0)  # noqa: E731
+        with torch.no_grad(), _one_thread():
+            theta_icp, theta_dl = model.net.branch_features(row(icp_features, torch.float32), row(dl_features, torch.float32))
+            normalized = model.net.fusion.prepare_errors(theta_icp, theta_dl, row(errors, torch.float32))
+        return cls(theta_icp, theta_dl, normalized, row(base, torch.float64))
+
+    def predict(self, model: LearnedOdometry, state: Any) -> NetOutput:
+        """``model.net``'s output for this pair with the current gate: the same operations from the gate on."""
+        with _one_thread():
+            return model.net.head_output(model.net.fusion.fuse(self.theta_icp, self.theta_dl, self.errors), self.base, state)
+
+
+def _adapt_pair(model: LearnedOdometry, adapter: OnlineAdapter, pair: _Pair, state: Any, overlap: float,
+                correspondences: Any) -> tuple[NetOutput | None, AdaptResult]:
+    """Adapt the gate on one pair; its prediction with the gate it ends with (None when skipped)."""
+    from inaf_batch.registration.alignment import alignment_energy, alignment_errors_torch
+
+    fixed = _as_tensors(correspondences)
+    seen: list[tuple[NetOutput, torch.Tensor | None]] = []  # each evaluation's output and full gate
+
+    def energy() -> torch.Tensor:
+        out = pair.predict(model, state)
+        seen.append((_detached(out), model.net.fusion.last_gate))
+        return alignment_energy(alignment_errors_torch(out.relative[0, 0], fixed))
+
+    result = adapter.adapt(energy, overlap)
+    if result.skipped:
+        return None, result
+    out, model.net.fusion.last_gate = seen[result.evaluation]
+    return out, result
+
+
+def _as_tensors(c: Any) -> Any:
+    """Correspondences with float64 tensors for arrays, converted once per pair rather than per
+    evaluation: ``alignment_errors_torch`` passes them through. Views as ``torch.as_tensor``
+    makes them, so the products see the same memory layout."""
+    return dataclasses.replace(c, **{f.name: torch.as_tensor(getattr(c, f.name), dtype=torch.float64)
+                                     for f in dataclasses.fields(c) if f.name != "overlap"})
+
+
+def _detached(out: NetOutput) -> NetOutput:
+    """``out`` off the autograd graph, which must not reach the next pair through the state."""
+    h, c = out.state
+    weights = None if out.weights is None else out.weights.detach()
+    return NetOutput(out.relative.detach(), out.correction.detach(), out.z.detach(), weights, (h.detach(), c.detach()))

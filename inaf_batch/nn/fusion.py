@@ -225,10 +225,20 @@ class InafFusion(Fusion):
 
     def gate(self, errors: Tensor) -> Tensor:
         """``w`` ``(..., icp_dim + dl_dim)`` for ``errors``, from the stored statistics (no update)."""
-        return _GATE_EPS + (1.0 - 2.0 * _GATE_EPS) * torch.sigmoid(self.gate_net(self.normalize_errors(errors)))
+        return self._gate_of_normalized(self.normalize_errors(errors))
+
+    def _gate_of_normalized(self, normalized: Tensor) -> Tensor:
+        return _GATE_EPS + (1.0 - 2.0 * _GATE_EPS) * torch.sigmoid(self.gate_net(normalized))
 
     def forward(self, theta_icp: Tensor | None, theta_dl: Tensor | None,
                 errors: Tensor | None = None) -> FusionOutput:
+        normalized = self.prepare_errors(theta_icp, theta_dl, errors)
+        assert theta_icp is not None and theta_dl is not None
+        return self.fuse(theta_icp, theta_dl, normalized)
+
+    def prepare_errors(self, theta_icp: Tensor | None, theta_dl: Tensor | None, errors: Tensor | None) -> Tensor:
+        """The forward before the gate: the inputs checked, the statistics updated (in training
+        mode) and ``e'`` returned, for :meth:`fuse`."""
         _check_pair("InafFusion", theta_icp, theta_dl, self.icp_dim, self.dl_dim)
         assert theta_icp is not None and theta_dl is not None
         if errors is None:
@@ -241,7 +251,12 @@ class InafFusion(Fusion):
             if not bool(torch.isfinite(log_e).all()):
                 raise ValueError("InafFusion got non-finite alignment errors in training mode")
             self._update_stats(log_e)
-        w = self.gate(errors)
+        return self.normalize_errors(errors)
+
+    def fuse(self, theta_icp: Tensor, theta_dl: Tensor, normalized: Tensor) -> FusionOutput:
+        """The forward from :meth:`prepare_errors`' ``e'`` on: the gate and what follows it. The
+        online adaptation re-runs only this part, since nothing before it depends on the gate."""
+        w = self._gate_of_normalized(normalized)
         self.last_gate = w.detach()
         w_icp, w_dl = w.split([self.icp_dim, self.dl_dim], dim=-1)
         z = self.net(torch.cat([w_icp * theta_icp, w_dl * theta_dl], dim=-1))

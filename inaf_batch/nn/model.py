@@ -15,7 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from inaf_batch.nn.encoders import ACTIVATIONS, IcpQeEncoder, RangeImageEncoder
-from inaf_batch.nn.fusion import AttentionFusion, DirectFusion, Fusion, InafFusion, SingleBranch
+from inaf_batch.nn.fusion import AttentionFusion, DirectFusion, Fusion, FusionOutput, InafFusion, SingleBranch
 from inaf_batch.nn.head import LstmHead, LstmState
 from inaf_batch.nn.pose import apply_correction
 
@@ -157,6 +157,15 @@ class OdometryNet(nn.Module):
 
     def forward(self, icp_features: Tensor | None, dl_features: Tensor | None, base: Tensor | None = None,
                 state: LstmState | None = None, errors: Tensor | None = None) -> NetOutput:
+        theta_icp, theta_dl = self.branch_features(icp_features, dl_features)
+        if isinstance(self.fusion, InafFusion):
+            fused = self.fusion(theta_icp, theta_dl, errors)
+        else:
+            fused = self.fusion(theta_icp, theta_dl)
+        return self.head_output(fused, base, state)
+
+    def branch_features(self, icp_features: Tensor | None, dl_features: Tensor | None) -> tuple[Tensor | None, Tensor | None]:
+        """theta_ICP and theta_DL of the configured branches (None for the others): the fusion's input."""
         c = self.config
         theta_icp = theta_dl = None
         if "icp" in c.branches:
@@ -170,13 +179,13 @@ class OdometryNet(nn.Module):
             if dl_features.shape[-1] != c.dl_dim:
                 raise ValueError(f"dl_features have {dl_features.shape[-1]} values, expected {c.dl_dim}")
             theta_dl = dl_features
-        if isinstance(self.fusion, InafFusion):
-            fused = self.fusion(theta_icp, theta_dl, errors)
-        else:
-            fused = self.fusion(theta_icp, theta_dl)
+        return theta_icp, theta_dl
+
+    def head_output(self, fused: FusionOutput, base: Tensor | None, state: LstmState | None) -> NetOutput:
+        """The LSTM head on the fused features, its correction applied to ``base`` (see :meth:`forward`)."""
         correction, new_state = self.head(fused.z, state)
         if base is None:
-            if c.base != "identity":
+            if self.config.base != "identity":
                 raise ValueError("base is required when config.base is 'icp'")
             base = torch.eye(4, dtype=correction.dtype, device=correction.device).expand(correction.shape[:-1] + (4, 4))
         elif base.shape != correction.shape[:-1] + (4, 4):

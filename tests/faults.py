@@ -45,8 +45,9 @@ def error_line(stderr: str) -> str:
 
 def outputs(out: Path) -> dict[str, bytes]:
     """Every file in `out` (hidden ones too) by name; in manifest.json, metrics.json and
-    metrics.md the fields that hold wall times (a stage's seconds, frames/s) and whether a stage
-    was cached are taken out: they differ between runs by nature, nothing else may."""
+    metrics.md the fields that hold wall times and memory (a stage's seconds, compute and wait
+    seconds, peak resident set, frames/s) and whether a stage was cached are taken out: they
+    differ between runs by nature, nothing else may."""
     found: dict[str, bytes] = {}
     for path in sorted(out.rglob("*")):
         if not path.is_file():
@@ -56,7 +57,8 @@ def outputs(out: Path) -> dict[str, bytes]:
         if name == "manifest.json":
             manifest = json.loads(data)
             for stage in manifest.get("stages", []):
-                del stage["seconds"], stage["cached"]
+                for measured in ("seconds", "compute_seconds", "wait_seconds", "peak_rss_mib", "cached"):
+                    del stage[measured]
             manifest.get("metrics", {}).pop("fps", None)
             data = json.dumps(manifest, indent=2).encode()
         elif name == "metrics.json":

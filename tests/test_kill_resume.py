@@ -60,6 +60,10 @@ KILL_POINTS: list[tuple[str, State]] = [
 ]
 
 
+def _left_a_temporary_file(out: Path) -> bool:
+    return any(p.name.startswith(".") for p in out.iterdir())
+
+
 def _run_args(drive: Path, out: Path, cache: Path) -> list[object]:
     return ["run", "--pipeline", "icp", "--input", drive, "--sequence", "00", "--out", out, "--cache-dir", cache]
 
@@ -98,8 +102,14 @@ def test_killed_runs_resume_to_identical_outputs(baseline, tmp_path):
     drive, out_a, _ = baseline
     out, cache = tmp_path / "out_b", tmp_path / "cache_b"
     for name, state in KILL_POINTS:
-        assert _kill_when(_run_args(drive, out, cache), cache, out, state), f"the run ended before the kill point '{name}'"
-    assert any(p.name.startswith(".") for p in out.iterdir()), "the last kill left no temporary file in --out"
+        # An output's temporary file lives for milliseconds: on a loaded machine the kill can land
+        # just after its rename, so that point is tried again (each run exports anew) until a kill
+        # leaves one behind.
+        for _ in range(5 if state is _export_file_open else 1):
+            assert _kill_when(_run_args(drive, out, cache), cache, out, state), f"the run ended before the kill point '{name}'"
+            if _left_a_temporary_file(out):
+                break
+    assert _left_a_temporary_file(out), "the last kill left no temporary file in --out"
     done = cli(*_run_args(drive, out, cache))
     assert done.returncode == 0, done.stderr
     assert outputs(out) == outputs(out_a)  # no temporary file of a killed export left either

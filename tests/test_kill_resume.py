@@ -61,7 +61,7 @@ KILL_POINTS: list[tuple[str, State]] = [
 
 
 def _left_a_temporary_file(out: Path) -> bool:
-    return any(p.name.startswith(".") for p in out.iterdir())
+    return out.is_dir() and any(p.name.startswith(".") for p in out.iterdir())
 
 
 def _run_args(drive: Path, out: Path, cache: Path) -> list[object]:

@@ -46,12 +46,19 @@ def _package_of(module: str, path: Path) -> str:
     return module if path.name == "__init__.py" else module.rpartition(".")[0]
 
 
-def imported_modules(module: str) -> set[str]:
+def imported_modules(module: str) -> frozenset[str]:
     """The project modules that ``module``'s source imports anywhere in its body, with the
     packages whose ``__init__`` runs on the way (the top-level package's is only lazy names)."""
     path = module_file(module)
     if path is None:
-        return set()
+        return frozenset()
+    stat = path.stat()
+    return _imports_of(module, path, stat.st_mtime_ns, stat.st_size)
+
+
+@lru_cache(maxsize=None)
+def _imports_of(module: str, path: Path, mtime_ns: int, size: int) -> frozenset[str]:
+    """Parsed once per file version: every stage's plan walks the shared modules again."""
     found: set[str] = set()
     for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
         if isinstance(node, ast.Import):
@@ -68,7 +75,7 @@ def imported_modules(module: str) -> set[str]:
     for name in found:
         parts = name.split(".")
         with_parents.update(".".join(parts[:i]) for i in range(2, len(parts) + 1))
-    return {name for name in with_parents if module_file(name) is not None}
+    return frozenset(name for name in with_parents if module_file(name) is not None)
 
 
 def code_closure(roots: tuple[str, ...]) -> tuple[str, ...]:

@@ -82,7 +82,7 @@ def input_options(command: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--input", "input_path", required=True, type=click.Path(path_type=Path), help="A KITTI odometry root (with sequences/ and poses/) plus --sequence, one sequence folder, an .mcap file, a ROS 1 .bag (or a folder of them) or a ROS 2 bag folder."),
         click.option("--sequence", help="Sequence of a KITTI root, e.g. 00."),
         click.option("--topic", help="PointCloud2 topic of a ROS log (needed when it has several)."),
-        click.option("--gt-topic", help="Ground-truth topic of a ROS log: PoseStamped, Odometry or /tf (guessed when unambiguous; 'none' for no ground truth)."),
+        click.option("--gt-topic", help="Ground-truth topic of a ROS log: PoseStamped, Odometry (of its child_frame_id, carried to the clouds' frame through /tf and /tf_static) or /tf (the clouds' frame in its tree's root); guessed when unambiguous; 'none' for no ground truth."),
         click.option("--frames", help="Frames A:B (B exclusive, either side optional), e.g. 0:150."),
         click.option("--pipeline", default=DEFAULT_PIPELINE, show_default=True, help="A shipped pipeline's name (inaf: the paper's method; icp: geometric only, twice as fast) or the path of a pipeline TOML file (ending in .toml or holding a /)."),
         click.option("--cache-dir", type=click.Path(path_type=Path), help="Cache of stage outputs [default: $INAF_CACHE_DIR or ./.inaf-cache]."),

@@ -75,9 +75,6 @@ SUPPORTED_ENCODINGS = ("cdr", "ros1")
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 BAG1_MAGIC = b"#ROSBAG V2.0\n"
 NO_GT = ("", "none")
-# Part of every fingerprint: a cache entry ingested under older ground-truth rules (Odometry's
-# child_frame_id and the TF tree ignored) must not be reused.
-GT_RULES = "tf-tree-1"
 
 # tf2_msgs/TFMessage is not in rosbags' ROS 1 Noetic store; this is its ROS 1 definition.
 _TF_MESSAGE_ROS1 = "geometry_msgs/TransformStamped[] transforms\n"
@@ -762,8 +759,9 @@ class RosSource:
 
     def fingerprint(self) -> str:
         """Names, sizes and modification times of the log's files, the topic, the ground-truth
-        request and rules, and the selection."""
-        digest = hashlib.sha256(f"{self.format}|{self.topic}|{self.gt_request}|{GT_RULES}|{self.selection}".encode())
+        request and the selection. The rules that read the ground truth are code: the ingest key
+        holds the digest of this module and of those it imports."""
+        digest = hashlib.sha256(f"{self.format}|{self.topic}|{self.gt_request}|{self.selection}".encode())
         for path in self.log.files:
             if path.is_file():
                 stat = path.stat()

@@ -366,3 +366,47 @@ def test_simulated_fast_turn_has_no_rotation_jumps():
     dt, dr = dt[3:], dr[3:]  # start-up pairs: no velocity prior, tiny map
     assert dr.max() < 0.4, f"per-pair rotation errors (deg): {np.round(dr, 3)}"
     assert np.median(dt) < 0.05, f"per-pair translation errors (cm): {np.round(dt * 100, 2)}"
+
+
+def _drive_maps(rebuild_fractions: tuple[float, ...]) -> tuple[list[VoxelHashMap], np.ndarray]:
+    """Maps fed the same 12 scans of a sensor moving along x, one per rebuild policy, and the
+    last sensor position."""
+    rng = np.random.default_rng(11)
+    maps = [VoxelHashMap(voxel_size=1.0, max_distance=12.0, max_points_per_voxel=9, rebuild_fraction=f) for f in rebuild_fractions]
+    origin = np.zeros(3)
+    for k in range(12):
+        origin = np.array([1.5 * k, 0.0, 0.0])
+        xy = rng.uniform(-14, 14, (1500, 2)) + origin[:2]
+        ground = np.c_[xy, 0.02 * xy[:, 0]]  # a gently tilted floor...
+        wall = np.c_[rng.uniform(-14, 14, 400) + origin[0], np.full(400, 6.0), rng.uniform(0, 3, 400)]  # ...and a wall
+        scan = np.vstack([ground, wall])
+        for vmap in maps:
+            vmap.update(scan, origin=origin)
+    return maps, origin
+
+
+def test_voxel_map_parts_answer_as_one_map():
+    # merged on every update (one part, as a single sorted map) against never merged (base + recent)
+    (merged, split), origin = _drive_maps((1e-9, 1e9))
+    assert split._n_base < split._n  # the second really keeps a recent part
+    by_key = lambda vmap: vmap.points[np.lexsort(vmap.points.T)]  # noqa: E731
+    np.testing.assert_array_equal(by_key(merged), by_key(split))
+    query = merged.points[::7] + np.random.default_rng(2).normal(0, 0.05, (len(merged.points[::7]), 3))
+    ia, pa_, na = merged.correspondences(query, 0.5)
+    ib, pb, nb = split.correspondences(query, 0.5)
+    np.testing.assert_array_equal(ia, ib)
+    np.testing.assert_array_equal(pa_, pb)
+    np.testing.assert_allclose(np.abs(np.einsum("ij,ij->i", na, nb)), 1.0, atol=1e-9)
+
+
+def test_voxel_map_crops_and_caps_between_merges():
+    (vmap,), origin = _drive_maps((1e9,))
+    points = vmap.points
+    assert len(points) == len(vmap) and len(vmap) < vmap._n  # the crop removed some, none merged away
+    assert np.linalg.norm(points - origin, axis=1).max() <= 12.0
+    _, counts = np.unique(np.floor(points), axis=0, return_counts=True)
+    assert counts.max() <= 9
+    # a removed point is never an answer, even where it is the nearest stored point
+    removed = vmap._pts[1 : vmap._n + 1][vmap._state[1 : vmap._n + 1] == 3]
+    _, targets, _ = vmap.correspondences(removed[:50], 0.3)
+    assert np.linalg.norm(targets - origin, axis=1).max(initial=0.0) <= 12.0

@@ -1,7 +1,7 @@
 """World-frame local map for scan-to-map ICP: a bounded voxel hash with normals.
 
-The map is a flat set of world points kept **sorted by a 63-bit voxel key**,
-so every operation is a vectorised numpy pass (sort-merge / mask / take)
+The map is a set of world points addressed by a **63-bit voxel key**, so every
+operation is a vectorised numpy pass (sort / searchsorted / mask / take)
 instead of a per-point hash-table walk:
 
 * key = coarse voxel (``voxel_size``, 3 x 18 bits, wrapping) followed by a
@@ -9,11 +9,17 @@ instead of a per-point hash-table walk:
   ``S = round(sqrt(max_points_per_voxel))``).  A sub-cell holds at most one
   point, a voxel at most ``max_points_per_voxel`` points, the first ones to
   arrive win (KISS-ICP's "minimum spacing inside a voxel" rule, quantised).
+* Two parts, so that a frame neither rewrites the map nor rebuilds a tree over
+  all of it: a **base**, sorted by key with its ``scipy.spatial.cKDTree``, and
+  the **recent** points appended since, with a small tree rebuilt on every
+  update.  A query asks both trees and keeps the nearer answer.  Once the
+  recent part holds ``rebuild_fraction`` of the base, the two are merged into
+  a new base (on simulated KITTI about every 10 frames).  Before, the whole
+  map was merge-sorted and its tree rebuilt every frame: 32 of the 51 ms a
+  scan took; now 7 of 30.
 * Points farther than ``max_distance`` from the current sensor position are
-  dropped on every update, so the map stays bounded.
-* One ``scipy.spatial.cKDTree`` over the map is built per map update
-  (:meth:`VoxelHashMap.prepare`); it serves every correspondence search of
-  the next frame and the normal estimation.
+  dropped on every update (marked removed, never matched nor used for a
+  normal, and left out at the next merge), so the map stays bounded.
 * Normals are estimated **lazily, once per point**: the first time a search
   returns a point whose normal is pending, its ``normal_neighbors`` nearest
   map points within ``normal_radius`` give a covariance whose smallest
@@ -46,6 +52,7 @@ _SUB_BITS = 9  # sub-cell index < 2**9, i.e. S <= 8
 _PENDING = 0
 _VALID = 1
 _NO_NORMAL = 2
+_REMOVED = 3  # cropped away; left in place until the next rebuild
 
 
 def voxel_down_sample(points: np.ndarray, voxel_size: float) -> np.ndarray:
@@ -157,6 +164,8 @@ class VoxelHashMap:
     normals.  ``points`` / ``normals`` / ``has_normal`` expose the state
     (read-only).  ``num_threads`` is cKDTree's ``workers``: results do not
     depend on it; above 1 it was slower here (a thread start per query).
+    ``rebuild_fraction``: the recent part is merged into the base (and the
+    base's tree rebuilt) once it holds this share of the base's points.
     """
 
     def __init__(
@@ -171,9 +180,12 @@ class VoxelHashMap:
         planarity: float = 3.0,
         normal_retries: int = 3,
         num_threads: int = 0,
+        rebuild_fraction: float = 0.15,
     ) -> None:
         if voxel_size <= 0 or max_distance <= 0 or max_points_per_voxel < 1:
             raise ValueError("voxel_size, max_distance and max_points_per_voxel must be positive")
+        if not rebuild_fraction > 0:
+            raise ValueError("rebuild_fraction must be positive")
         self.voxel_size = float(voxel_size)
         self.max_distance = float(max_distance)
         self.max_points_per_voxel = int(max_points_per_voxel)
@@ -183,46 +195,58 @@ class VoxelHashMap:
         self.min_normal_neighbors = int(min_normal_neighbors)
         self.planarity = float(planarity)
         self.normal_retries = int(normal_retries)
+        self.rebuild_fraction = float(rebuild_fraction)
         self.workers = int(num_threads) if num_threads > 0 else (len(os.sched_getaffinity(0)) or 1)
         self.clear()
 
     # ------------------------------------------------------------------ state
     def clear(self) -> None:
-        # Storage carries one padding row (index M: cKDTree's "no neighbour"
-        # answer) that is never a valid match.
-        self._keys = np.empty(0, dtype=np.int64)
+        # Storage row 0 is padding (the answer for "no neighbour"), never a valid match; rows
+        # 1..n_base are the base, sorted by key; rows n_base+1..n the recent points, in arrival order.
+        self._n = 0
+        self._n_base = 0
+        self._removed = 0
         self._pts = np.zeros((1, 3), dtype=np.float64)
         self._nrm = np.zeros((1, 3), dtype=np.float64)
         self._state = np.full(1, _NO_NORMAL, dtype=np.int8)
         self._tries = np.zeros(1, dtype=np.int8)
         self._attempted = np.zeros(1, dtype=bool)
-        self._tree: cKDTree | None = None
+        self._base_keys = np.empty(0, dtype=np.int64)
+        self._recent_keys = np.empty(0, dtype=np.int64)  # sorted
+        self._recent_rows = np.empty(0, dtype=np.int64)  # the storage row of each
+        self._base_tree: cKDTree | None = None
+        self._recent_tree: cKDTree | None = None
+        self._trees_ready = False
 
     def __len__(self) -> int:
-        return len(self._keys)
+        return self._n - self._removed
 
     @property
     def empty(self) -> bool:
-        return len(self._keys) == 0
+        return len(self) == 0
+
+    def _alive_rows(self) -> np.ndarray:
+        return 1 + np.flatnonzero(self._state[1 : self._n + 1] != _REMOVED)
+
+    def _view(self, array: np.ndarray) -> np.ndarray:
+        v = array[self._alive_rows()]
+        v.flags.writeable = False
+        return v
 
     @property
     def points(self) -> np.ndarray:
-        """(M,3) world points (read-only view)."""
-        v = self._pts[:-1]
-        v.flags.writeable = False
-        return v
+        """(M,3) world points (read-only copy)."""
+        return self._view(self._pts)
 
     @property
     def normals(self) -> np.ndarray:
         """(M,3) unit normals; rows without a (yet) estimated normal are zero."""
-        v = self._nrm[:-1]
-        v.flags.writeable = False
-        return v
+        return self._view(self._nrm)
 
     @property
     def has_normal(self) -> np.ndarray:
         """(M,) whether a point has a valid normal (estimated lazily)."""
-        return self._state[:-1] == _VALID
+        return self._state[self._alive_rows()] == _VALID
 
     # ------------------------------------------------------------------- keys
     def _keys_of(self, points: np.ndarray) -> np.ndarray:
@@ -234,6 +258,19 @@ class VoxelHashMap:
         key = (c[:, 0] << (2 * _COORD_BITS)) | (c[:, 1] << _COORD_BITS) | c[:, 2]
         sub_idx = (sub[:, 0] * s + sub[:, 1]) * s + sub[:, 2]
         return (key << _SUB_BITS) | sub_idx
+
+    def _reserve(self, rows: int) -> None:
+        """Room for ``rows`` storage rows (padding included), growing geometrically."""
+        capacity = len(self._pts)
+        if rows <= capacity:
+            return
+        capacity = max(rows, 2 * capacity)
+        for name in ("_pts", "_nrm", "_state", "_tries"):
+            old = getattr(self, name)
+            grown = np.zeros((capacity,) + old.shape[1:], dtype=old.dtype)
+            grown[: self._n + 1] = old[: self._n + 1]
+            setattr(self, name, grown)
+        self._attempted = np.zeros(capacity, dtype=bool)
 
     # ----------------------------------------------------------------- update
     def update(self, points: np.ndarray, origin: np.ndarray) -> int:
@@ -247,93 +284,162 @@ class VoxelHashMap:
         """
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         origin = np.asarray(origin, dtype=np.float64).reshape(3)
-        m = len(self._keys)
-        new_keys = self._keys_of(pts)
-        order = np.argsort(new_keys, kind="stable")
-        new_keys = new_keys[order]
-        if len(new_keys):  # one point per sub-cell among the new ones
-            first = np.empty(len(new_keys), dtype=bool)
-            first[0] = True
-            np.not_equal(new_keys[1:], new_keys[:-1], out=first[1:])
-            order, new_keys = order[first], new_keys[first]
-        n = len(new_keys)
+        order, new_keys = self._admitted(pts)
+        new_pts = pts[order]
+        d = new_pts - origin
+        near = np.einsum("ij,ij->i", d, d) <= self.max_distance**2
+        new_pts, new_keys = new_pts[near], new_keys[near]
+        self._crop(origin)
+        self._append(new_pts, new_keys)
+        if self._n - self._n_base > self.rebuild_fraction * self._n_base or self._removed > self.rebuild_fraction * self._n:
+            self._rebuild()
+        self._trees_ready = False
+        return len(new_pts)
 
-        # merge the two sorted runs (stable: a map key precedes an equal new one)
-        all_keys = np.concatenate([self._keys, new_keys])
-        perm = np.argsort(all_keys, kind="stable")
-        sk = all_keys[perm]
-        is_new = perm >= m
-        if n and m:
-            dup = np.zeros(len(sk), dtype=bool)
-            np.equal(sk[1:], sk[:-1], out=dup[1:])  # only a new key can repeat
-            perm, sk, is_new = perm[~dup], sk[~dup], is_new[~dup]
-        if n:
-            # voxel cap: map points of the voxel + rank among its new points
-            coarse = sk >> _SUB_BITS
-            start = np.empty(len(coarse), dtype=bool)
-            start[0] = True
-            np.not_equal(coarse[1:], coarse[:-1], out=start[1:])
-            gid = np.cumsum(start) - 1
-            old = ~is_new
-            map_count = np.add.reduceat(old.astype(np.int64), np.flatnonzero(start))
-            new_before = np.cumsum(is_new) - is_new
-            rank = new_before - new_before[start][gid]
-            keep = old | (map_count[gid] + rank < self.max_points_per_voxel)
-            perm, sk, is_new = perm[keep], sk[keep], is_new[keep]
+    def _admitted(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(indices into ``pts``, their keys, ascending) of the new points the map takes."""
+        keys = self._keys_of(pts)
+        order = np.argsort(keys, kind="stable")
+        keys = keys[order]
+        if len(keys) == 0:
+            return order, keys
+        first = np.empty(len(keys), dtype=bool)  # one point per sub-cell among the new ones
+        first[0] = True
+        np.not_equal(keys[1:], keys[:-1], out=first[1:])
+        free = first & ~_contains(self._base_keys, keys) & ~_contains(self._recent_keys, keys)
+        order, keys = order[free], keys[free]
+        if len(keys) == 0:
+            return order, keys
+        # voxel cap: the map's points of the voxel, then the new ones in sub-cell order
+        coarse = keys >> _SUB_BITS
+        start = np.empty(len(coarse), dtype=bool)
+        start[0] = True
+        np.not_equal(coarse[1:], coarse[:-1], out=start[1:])
+        group_start = np.flatnonzero(start)
+        rank = np.arange(len(keys)) - group_start[np.cumsum(start) - 1]
+        in_map = _voxel_counts(self._base_keys, coarse) + _voxel_counts(self._recent_keys, coarse)
+        keep = in_map + rank < self.max_points_per_voxel
+        return order[keep], keys[keep]
 
-        all_pts = np.concatenate([self._pts[:m], pts[order]]) if n else self._pts[:m]
-        d = all_pts - origin
-        near = (np.einsum("ij,ij->i", d, d) <= self.max_distance**2)[perm]
-        perm, sk, is_new = perm[near], sk[near], is_new[near]
-        inserted = int(np.count_nonzero(is_new))
+    def _crop(self, origin: np.ndarray) -> None:
+        """Mark the stored points farther than ``max_distance`` from ``origin`` removed."""
+        if self._n == 0:
+            return
+        d = self._pts[1 : self._n + 1] - origin
+        far = np.einsum("ij,ij->i", d, d) > self.max_distance**2
+        state = self._state[1 : self._n + 1]
+        far &= state != _REMOVED
+        count = int(np.count_nonzero(far))
+        if count:
+            state[far] = _REMOVED
+            self._removed += count
 
-        k = len(perm)
-        old_idx = np.where(is_new, m, perm)  # new points read the padding row
-        pts_out = np.empty((k + 1, 3))
-        np.take(all_pts, perm, axis=0, out=pts_out[:k])
-        pts_out[k] = 0.0
-        nrm_out = np.empty((k + 1, 3))
-        np.take(self._nrm, old_idx, axis=0, out=nrm_out[:k])
-        nrm_out[k] = 0.0
-        state = np.empty(k + 1, dtype=np.int8)
-        np.take(self._state, old_idx, out=state[:k])
-        state[:k][is_new] = _PENDING
-        state[k] = _NO_NORMAL
-        tries = np.empty(k + 1, dtype=np.int8)
-        np.take(self._tries, old_idx, out=tries[:k])
-        tries[:k][is_new] = 0
-        tries[k] = 0
-        self._keys, self._pts, self._nrm, self._state, self._tries = sk, pts_out, nrm_out, state, tries
-        self._tree = None
-        return inserted
+    def _append(self, pts: np.ndarray, keys: np.ndarray) -> None:
+        k = len(pts)
+        if k == 0:
+            return
+        self._reserve(self._n + k + 1)
+        rows = np.arange(self._n + 1, self._n + k + 1)
+        self._pts[rows] = pts
+        self._nrm[rows] = 0.0
+        self._state[rows] = _PENDING
+        self._tries[rows] = 0
+        self._n += k
+        merged = np.concatenate([self._recent_keys, keys])
+        by_key = np.argsort(merged, kind="stable")
+        self._recent_keys = merged[by_key]
+        self._recent_rows = np.concatenate([self._recent_rows, rows])[by_key]
+
+    def _rebuild(self) -> None:
+        """Merge the recent points into the base, sorted by key, and drop the removed ones."""
+        keys = np.concatenate([self._base_keys, self._recent_keys])
+        rows = np.concatenate([np.arange(1, self._n_base + 1), self._recent_rows])
+        by_key = np.argsort(keys, kind="stable")
+        keys, rows = keys[by_key], rows[by_key]
+        alive = self._state[rows] != _REMOVED
+        keys, rows = keys[alive], rows[alive]
+        n = len(rows)
+        take = np.concatenate([[0], rows])
+        self._pts = self._pts[take]
+        self._nrm = self._nrm[take]
+        self._state = self._state[take]
+        self._tries = self._tries[take]
+        self._attempted = np.zeros(n + 1, dtype=bool)
+        self._n = self._n_base = n
+        self._removed = 0
+        self._base_keys = keys
+        self._recent_keys = np.empty(0, dtype=np.int64)
+        self._recent_rows = np.empty(0, dtype=np.int64)
+        self._base_tree = None
 
     # ------------------------------------------------------------- searching
     def prepare(self) -> None:
-        """Build this frame's KD-tree (once per map update)."""
-        if self._tree is not None:
+        """Build the trees this map update needs: the recent part's (every update, small) and the
+        base's (after a rebuild only)."""
+        if self._trees_ready:
             return
-        m = len(self._keys)
-        self._attempted = np.zeros(m + 1, dtype=bool)
-        # unbalanced, non-compact: ~2x faster to build, queries as fast
-        self._tree = cKDTree(
-            self._pts[:m] if m else self._pts,
-            leafsize=16,
-            balanced_tree=False,
-            compact_nodes=False,
-        )
+        self._attempted[:] = False
+        if self._base_tree is None and self._n_base:
+            self._base_tree = _tree(self._pts[1 : self._n_base + 1])
+        recent = self._n - self._n_base
+        self._recent_tree = _tree(self._pts[self._n_base + 1 : self._n + 1]) if recent else None
+        self._trees_ready = True
+
+    def _parts(self) -> list[tuple[cKDTree, int]]:
+        """(tree, storage row of its point 0) of each part that holds points."""
+        parts = []
+        if self._n_base and self._base_tree is not None:
+            parts.append((self._base_tree, 1))
+        if self._recent_tree is not None:
+            parts.append((self._recent_tree, self._n_base + 1))
+        return parts
+
+    def _query(self, points: np.ndarray, k: int, radius: float) -> np.ndarray:
+        """(P, <=k) storage rows of each point's ``k`` nearest stored points within ``radius``,
+        nearest first, 0 past the last; removed points included.  A tie goes to the base."""
+        dists, rows = [], []
+        for tree, first_row in self._parts():
+            kk = min(k, tree.n)
+            dist, idx = tree.query(points, k=kk, distance_upper_bound=radius, workers=self.workers)
+            dists.append(dist.reshape(len(points), kk))
+            rows.append(np.where(idx < tree.n, idx + first_row, 0).reshape(len(points), kk))
+        if len(rows) == 1:
+            return rows[0]
+        dist, row = np.hstack(dists), np.hstack(rows)
+        if k == 1:
+            return np.take_along_axis(row, np.argmin(dist, axis=1)[:, None], axis=1)
+        return np.take_along_axis(row, np.argsort(dist, axis=1, kind="stable")[:, :k], axis=1)
+
+    def _nearest_alive(self, points: np.ndarray, k: int, radius: float) -> np.ndarray:
+        """(P,k) storage rows of each point's ``k`` nearest points within ``radius`` that are not
+        removed, nearest first, 0 past the last: the answer of a map without them.  Where removed
+        points took some of the ``k`` places, those queries are asked again for more."""
+        k = min(k, len(self))
+        out = np.zeros((len(points), k), dtype=np.int64)
+        if k == 0 or not self._parts():
+            return out
+        rows, todo, asked = self._query(points, k, radius), np.arange(len(points)), k
+        while True:
+            alive = (rows != 0) & (self._state[rows] != _REMOVED)
+            if not self._removed:
+                out[todo] = rows[:, :k]
+                return out
+            front = np.argsort(~alive, axis=1, kind="stable")[:, :k]
+            out[todo] = np.take_along_axis(np.where(alive, rows, 0), front, axis=1)
+            # short of k and every place filled: more may lie beyond
+            more = (alive.sum(axis=1) < k) & (rows != 0).all(axis=1)
+            if not more.any() or asked >= self._n:
+                return out
+            todo, asked = todo[more], min(2 * asked, self._n)
+            rows = self._query(points[todo], asked, radius)
 
     def _estimate_normals(self, idx: np.ndarray) -> None:
-        """Normals of map points ``idx`` from their map neighbourhoods."""
+        """Normals of the stored points at rows ``idx`` from their map neighbourhoods."""
         self._attempted[idx] = True
-        m = len(self._keys)
-        k = min(self.normal_neighbors, m)
-        _, nb = self._tree.query(
-            self._pts[idx], k=k, distance_upper_bound=self.normal_radius, workers=self.workers
-        )
-        nb = nb.reshape(len(idx), k)
-        mask = nb < m
+        nb = self._nearest_alive(self._pts[idx], self.normal_neighbors, self.normal_radius)
+        mask = nb > 0
         cnt = mask.sum(axis=1)
-        nbp = self._pts[nb]  # padding row is (0,0,0) and masked below
+        nbp = self._pts[nb]  # the padding row is (0,0,0) and masked below
         w = mask.astype(np.float64)
         safe = np.maximum(cnt, 1).astype(np.float64)
         mean = (nbp * w[:, :, None]).sum(axis=1) / safe[:, None]
@@ -366,11 +472,9 @@ class VoxelHashMap:
         most one attempt per point per map update).
         """
         self.prepare()
-        if len(self._keys) == 0:
+        if self.empty:
             return np.empty(0, dtype=np.intp), np.empty((0, 3)), np.empty((0, 3))
-        _, nn = self._tree.query(
-            query, k=1, distance_upper_bound=max_distance, workers=self.workers
-        )
+        nn = self._nearest_alive(query, 1, max_distance)[:, 0]
         state = self._state[nn]
         todo = (state == _PENDING) & ~self._attempted[nn]
         if todo.any():
@@ -379,3 +483,25 @@ class VoxelHashMap:
         sel = np.flatnonzero(state == _VALID)
         nn = nn[sel]
         return sel, self._pts[nn], self._nrm[nn]
+
+
+def _tree(points: np.ndarray) -> cKDTree:
+    # unbalanced, non-compact: ~2x faster to build, queries as fast
+    return cKDTree(points, leafsize=16, balanced_tree=False, compact_nodes=False)
+
+
+def _contains(sorted_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:
+    """Whether each of ``keys`` is in ``sorted_keys``."""
+    if len(sorted_keys) == 0:
+        return np.zeros(len(keys), dtype=bool)
+    at = np.searchsorted(sorted_keys, keys)
+    return sorted_keys[np.minimum(at, len(sorted_keys) - 1)] == keys
+
+
+def _voxel_counts(sorted_keys: np.ndarray, coarse: np.ndarray) -> np.ndarray:
+    """How many of ``sorted_keys`` lie in each voxel ``coarse`` (a key without its sub-cell)."""
+    if len(sorted_keys) == 0:
+        return np.zeros(len(coarse), dtype=np.int64)
+    low = np.searchsorted(sorted_keys, coarse << _SUB_BITS)
+    high = np.searchsorted(sorted_keys, (coarse + 1) << _SUB_BITS)
+    return high - low

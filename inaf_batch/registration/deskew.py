@@ -82,16 +82,22 @@ class DeskewingOdometry:
                 self._first_scan = (points, point_time, stamp)
             return odometry.register_frame(points, stamp)
         if odometry.frames > 1 or self._first_scan is None:
-            return odometry.register_frame(deskew(points, point_time, self._velocity(point_time)), stamp)
+            return self._register_deskewed(points, point_time, self._velocity(point_time), stamp)
         first = odometry.register_frame(points, stamp)
         velocity = self._velocity(point_time)
         self.odometry = ScanToMapOdometry(self.config)
         self.odometry.threshold = odometry.threshold  # the start's deviation from standing still is a real sample
         first_points, first_time, first_stamp = self._first_scan
-        self.odometry.register_frame(deskew(first_points, first_time, velocity), first_stamp)
+        self._register_deskewed(first_points, first_time, velocity, first_stamp)
         self.odometry.last_delta, self.odometry.last_dt = first.relative, odometry.last_dt
         self._first_scan = None
-        return self.odometry.register_frame(deskew(points, point_time, velocity), stamp)
+        return self._register_deskewed(points, point_time, velocity, stamp)
+
+    def _register_deskewed(self, points: np.ndarray, point_time: np.ndarray, velocity: np.ndarray, stamp: float | None) -> FrameRegistration:
+        # Only the points the map takes are deskewed (chosen by their captured positions): a fifth of
+        # the scan, and the deskew cost 18 ms a scan on all of them.
+        keep = self.odometry.map_point_indices(points)
+        return self.odometry.register_map_points(deskew(points[keep], point_time[keep], velocity), stamp)
 
     def _velocity(self, point_time: np.ndarray) -> np.ndarray:
         return constant_velocity(self.odometry.last_delta, self.odometry.last_dt, point_time)

@@ -43,7 +43,7 @@ import numpy as np
 from inaf_batch.geometry import se3
 
 from .quality import RegistrationQuality, compute_quality, point_to_plane_jacobians
-from .voxel_map import VoxelHashMap, voxel_down_sample
+from .voxel_map import VoxelHashMap, voxel_down_sample, voxel_first_indices
 
 __all__ = [
     "IcpConfig",
@@ -369,25 +369,33 @@ class ScanToMapOdometry:
         float32 input stays float32 here (the float64 conversion happens on
         the ~10x fewer downsampled points); non-finite returns are dropped.
         """
-        pts = np.asarray(points)
-        if pts.ndim != 2 or pts.shape[1] < 3:
-            raise ValueError(f"points must be (N, 3), got shape {pts.shape}")
-        if pts.dtype not in (np.float32, np.float64):
-            pts = pts.astype(np.float64)
+        pts = _xyz(points)
+        return np.take(pts, self._in_range(pts), axis=0)
+
+    def _in_range(self, pts: np.ndarray) -> np.ndarray:
         x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
         r2 = x * x
         r2 += y * y
         r2 += z * z
         # (NaN compares False: non-finite returns are dropped too)
-        keep = (r2 >= self.config.min_range**2) & (r2 <= self.config.max_range**2)
-        return np.take(pts[:, :3], np.flatnonzero(keep), axis=0)
+        return np.flatnonzero((r2 >= self.config.min_range**2) & (r2 <= self.config.max_range**2))
+
+    def map_point_indices(self, points: np.ndarray) -> np.ndarray:
+        """Ascending indices of the scan points the map takes: in range, the first of each map
+        voxel.  What :meth:`register_map_points` expects, selected before a per-point correction
+        (the deskew) so that the correction runs on ~5x fewer points."""
+        pts = _xyz(points)
+        near = self._in_range(pts)
+        return near[voxel_first_indices(pts[near], self.config.map_voxel_factor * self.config.voxel_size)]
 
     def downsample(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(points for the map, points to register), both sensor frame."""
         v = self.config.voxel_size
         for_map = voxel_down_sample(frame, self.config.map_voxel_factor * v)
-        source = voxel_down_sample(for_map, self.config.source_voxel_factor * v)
-        return for_map, source
+        return for_map, self._source(for_map)
+
+    def _source(self, for_map: np.ndarray) -> np.ndarray:
+        return voxel_down_sample(for_map, self.config.source_voxel_factor * self.config.voxel_size)
 
     def predict(self, dt: float | None = None) -> np.ndarray:
         """Constant-velocity prediction of the world pose of a frame ``dt`` s after the last: the
@@ -432,8 +440,14 @@ class ScanToMapOdometry:
     def register_frame(self, points: np.ndarray, stamp: float | None = None) -> FrameRegistration:
         """Register one scan ((N,3) sensor frame; its stamp in s, when known) and add it to the
         local map."""
-        frame = self.preprocess(points)
-        for_map, source = self.downsample(frame)
+        pts = _xyz(points)
+        return self.register_map_points(pts[self.map_point_indices(pts)], stamp)
+
+    def register_map_points(self, for_map: np.ndarray, stamp: float | None = None) -> FrameRegistration:
+        """:meth:`register_frame` from the scan's points at :meth:`map_point_indices` (sensor
+        frame, corrected where the caller corrects them)."""
+        for_map = np.asarray(for_map, dtype=np.float64)
+        source = self._source(for_map)
         dt = _interval(self.last_stamp, stamp)
         guess = self.predict(dt)
         estimate, quality = self.register(source, guess)
@@ -449,3 +463,13 @@ class ScanToMapOdometry:
         self.last_pose = pose
         self.frames += 1
         return FrameRegistration(relative=relative.copy(), pose=pose.copy(), quality=quality)
+
+
+def _xyz(points: np.ndarray) -> np.ndarray:
+    """The (N,3) coordinates of (N,>=3) points, float32 kept, other types as float64."""
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] < 3:
+        raise ValueError(f"points must be (N, 3), got shape {pts.shape}")
+    if pts.dtype not in (np.float32, np.float64):
+        pts = pts.astype(np.float64)
+    return pts[:, :3]

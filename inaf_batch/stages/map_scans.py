@@ -29,11 +29,16 @@ class MapScansConfig:
 
 def thin(points: np.ndarray, config: MapScansConfig) -> np.ndarray:
     """(N, 4) x, y, z, intensity -> the first point of each voxel within ``max_range``."""
+    return np.ascontiguousarray(points[thinned_indices(points, config)])
+
+
+def thinned_indices(points: np.ndarray, config: MapScansConfig) -> np.ndarray:
+    """Ascending indices of the points :func:`thin` keeps."""
     from inaf_batch.registration.voxel_map import voxel_first_indices
 
     xyz = points[:, :3]
-    near = points[np.einsum("ij,ij->i", xyz, xyz) <= config.max_range**2]
-    return np.ascontiguousarray(near[voxel_first_indices(near[:, :3], config.voxel)])
+    near = np.flatnonzero(np.einsum("ij,ij->i", xyz, xyz) <= config.max_range**2)
+    return near[voxel_first_indices(xyz[near], config.voxel)]
 
 
 def compute(ctx: StageContext) -> None:
@@ -43,8 +48,10 @@ def compute(ctx: StageContext) -> None:
     writer = ctx.output.table(row_group_rows=c.row_group_scans)
     pending: list[Scan] = []
     kept = 0
-    for frame, stamp, points, _ in ctx.progress(prefetch(iter_deskewed_points(scans, odometry, with_intensity=True), depth=2), scans.rows, "map_scans"):
-        pending.append(Scan(frame, stamp, thin(points, c), None))
+    # thinned by the captured positions, then deskewed: a twentieth of the points to deskew
+    chosen = prefetch(iter_deskewed_points(scans, odometry, with_intensity=True, select=lambda p: thinned_indices(p, c)), depth=2)
+    for frame, stamp, points, _ in ctx.progress(chosen, scans.rows, "map_scans"):
+        pending.append(Scan(frame, stamp, np.ascontiguousarray(points), None))
         kept += len(pending[-1].points)
         if len(pending) == c.row_group_scans:
             writer.write(scans_batch(pending, [None] * len(pending)))

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -122,12 +122,13 @@ def predict_sequence(model: LearnedOdometry, icp_features: Any | None, dl_featur
 
 
 def predict_adapting(model: LearnedOdometry, icp_features: Any, dl_features: Any, base: Any, errors: Any,
-                     feedback: list, config: Any) -> tuple[Prediction, dict[str, Any]]:
+                     feedback: Iterable[tuple[float, Any]], config: Any) -> tuple[Prediction, dict[str, Any]]:
     """INAF over a drive pair by pair, adapting the gate online: each pair is predicted, the
     gate takes a few steps lowering the alignment error of that prediction (correspondences
-    ``feedback[t] = (overlap, Correspondences or None)`` held fixed), and the pair is predicted
-    again with the adapted gate, which carries on to the next pairs. The trained weights are
-    restored afterwards, so the model object is unchanged.
+    ``(overlap, Correspondences or None)``, the t-th item of ``feedback``, held fixed), and the
+    pair is predicted again with the adapted gate, which carries on to the next pairs. The
+    trained weights are restored afterwards, so the model object is unchanged. ``feedback`` is
+    taken one item per pair, so it may be a stream: a drive's correspondences need not fit in memory.
 
     The same numbers as running the whole net at every evaluation, for less: what comes before
     the gate is computed once per pair (:class:`_Pair`), and the pair's prediction is the
@@ -140,9 +141,8 @@ def predict_adapting(model: LearnedOdometry, icp_features: Any, dl_features: Any
     adapter = OnlineAdapter(list(fusion.gate_parameters()), config)
     outputs, results, state = [], [], None
     try:
-        for t in range(len(base)):
+        for t, (overlap, correspondences) in zip(range(len(base)), feedback, strict=True):
             pair = _Pair.of(model, icp_features, dl_features, base, errors, t)
-            overlap, correspondences = feedback[t]
             out = None
             if correspondences is not None:
                 out, result = _adapt_pair(model, adapter, pair, state, overlap, correspondences)
@@ -151,7 +151,7 @@ def predict_adapting(model: LearnedOdometry, icp_features: Any, dl_features: Any
                 with torch.no_grad():
                     out = pair.predict(model, state)
             state = out.state
-            outputs.append(out)
+            outputs.append(out._replace(state=None))  # the state goes on to the next pair only
     finally:
         drift = adapter.drift()
         adapter.reset()

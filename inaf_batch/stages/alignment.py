@@ -6,7 +6,7 @@ adapting online, re-evaluates them at its own predicted pose."""
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -23,6 +23,7 @@ if TYPE_CHECKING:  # the module imports torch: loaded only when the stage runs
 
 # the errors when no correspondence set could be drawn: the gate's largest inputs
 NO_PAIRS_ERRORS = (1.0, 1.0, 4.0)
+ROW_GROUP = 64  # scans per Parquet row group
 
 
 @dataclass(frozen=True)
@@ -47,7 +48,9 @@ def compute(ctx: StageContext) -> None:
     scans = ctx.inputs["ingest"]
     search = AlignmentConfig(points=config.pairs, max_distance=config.max_distance, normal_neighbours=config.normal_neighbours,
                              min_correspondences=config.min_pairs, seed=config.seed)
-    frames, stamps, errors, overlaps, pairs = [], [], [], [], []
+    # Written ROW_GROUP scans at a time: a drive's correspondences (24 kB a scan) never sit in memory together.
+    writer = ctx.output.table(row_group_rows=ROW_GROUP)
+    rows = _Rows()
     previous = None
     clouds = prefetch(_indexed_clouds(scans, config.cloud_points, config.seed), depth=2)
     for index, (frame, stamp, cloud) in enumerate(ctx.progress(clouds, scans.rows, "alignment")):
@@ -59,13 +62,34 @@ def compute(ctx: StageContext) -> None:
                 kept = np.hstack([c.source, c.target, c.target_normals, c.source_normals]).astype(np.float32).reshape(-1)
             except TooFewCorrespondences:
                 pass
-        frames.append(frame)
-        stamps.append(stamp)
-        errors.append(e)
-        overlaps.append(overlap)
-        pairs.append(kept)
+        rows.append(frame, stamp, e, overlap, kept)
+        if len(rows.frames) == ROW_GROUP:
+            writer.write(rows.table())
+            rows = _Rows()
         previous = cloud  # its tree serves as the next pair's target
-    ctx.output.write_table(_table(frames, stamps, np.asarray(errors, dtype=np.float64), overlaps, pairs))
+    if rows.frames:
+        writer.write(rows.table())
+
+
+@dataclass
+class _Rows:
+    """The scans of one row group, until it is written."""
+
+    frames: list[int] = field(default_factory=list)
+    stamps: list[float] = field(default_factory=list)
+    errors: list[tuple[float, float, float]] = field(default_factory=list)
+    overlaps: list[float] = field(default_factory=list)
+    pairs: list[np.ndarray | None] = field(default_factory=list)
+
+    def append(self, frame: int, stamp: float, errors: tuple[float, float, float], overlap: float, pairs: np.ndarray | None) -> None:
+        self.frames.append(frame)
+        self.stamps.append(stamp)
+        self.errors.append(errors)
+        self.overlaps.append(overlap)
+        self.pairs.append(pairs)
+
+    def table(self) -> pa.Table:
+        return _table(self.frames, self.stamps, np.asarray(self.errors, dtype=np.float64), self.overlaps, self.pairs)
 
 
 def _indexed_clouds(scans: CacheEntry, count: int, seed: int) -> Iterator[tuple[int, float, IndexedCloud]]:

@@ -5,7 +5,10 @@ digest, so new weights recompute it (and only it, and what follows)."""
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow as pa
@@ -16,6 +19,11 @@ from inaf_batch.errors import ConfigError
 from inaf_batch.schemas import load_schema
 from inaf_batch.stages.dl_pe import load_model
 from inaf_batch.stages.tables import fixed_column, fixed_values, optional_list_column, poses_column
+
+if TYPE_CHECKING:  # the module imports torch: loaded only when the stage runs
+    from inaf_batch.registration.alignment import Correspondences
+
+FEEDBACK_BATCH = 32  # scans of correspondences read at once (about 0.8 MB)
 
 
 @dataclass(frozen=True)
@@ -60,25 +68,35 @@ def dl_inputs(entry: CacheEntry, dim: int) -> tuple[np.ndarray, np.ndarray, np.n
     return table.column("frame").to_numpy(), table.column("stamp").to_numpy(), values
 
 
-def alignment_inputs(entry: CacheEntry, frames: np.ndarray) -> tuple[np.ndarray, list]:
-    """The alignment errors (N, 3) and, per scan, (overlap, correspondences or None)."""
-    from inaf_batch.registration.alignment import Correspondences
-
-    table = entry.read_table()
+def alignment_errors(entry: CacheEntry, frames: np.ndarray) -> np.ndarray:
+    """The alignment errors (N, 3), refused when the alignment covers other frames than ``frames``."""
+    table = entry.read_table(columns=["frame", "errors"])  # small fixed columns: read whole
     if not np.array_equal(table.column("frame").to_numpy(), frames):
         raise ConfigError("pipeline", "alignment and icp_qe cover different frames")
-    errors = fixed_values(table, "errors", 3).astype(np.float32)
-    pairs = table.column("pairs").combine_chunks()
-    offsets, values = pairs.offsets.to_numpy(), pairs.values.to_numpy(zero_copy_only=False)  # no Python lists: 6,000 floats a scan
-    present = ~np.asarray(pairs.is_null().to_numpy(zero_copy_only=False))
-    feedback = []
-    for index, overlap in enumerate(table.column("overlap").to_numpy()):
-        c = None
-        if present[index]:
-            rows = values[offsets[index] : offsets[index + 1]].astype(np.float64).reshape(-1, 12)
-            c = Correspondences(rows[:, 0:3], rows[:, 3:6], rows[:, 6:9], rows[:, 9:12], float(overlap))
-        feedback.append((float(overlap), c))
-    return errors, feedback
+    return fixed_values(table, "errors", 3).astype(np.float32)
+
+
+def iter_feedback(entry: CacheEntry, batch_size: int = FEEDBACK_BATCH) -> Iterator[tuple[float, Correspondences | None]]:
+    """Per scan, (overlap, correspondences or None), read ``batch_size`` scans at a time: a drive's
+    correspondences (24 kB a scan, 48 kB as float64) never sit in memory together."""
+    from inaf_batch.registration.alignment import Correspondences
+
+    for batch in entry.iter_batches(columns=["overlap", "pairs"], batch_size=batch_size):
+        pairs = batch.column("pairs")
+        # .offsets point into .values (the whole child array, for a sliced batch too); no Python lists: 6,000 floats a scan
+        offsets, values = pairs.offsets.to_numpy(), pairs.values.to_numpy(zero_copy_only=False)
+        present = ~np.asarray(pairs.is_null().to_numpy(zero_copy_only=False))
+        for row, overlap in enumerate(batch.column("overlap").to_numpy()):
+            c = None
+            if present[row]:
+                rows = values[offsets[row] : offsets[row + 1]].astype(np.float64).reshape(-1, 12)
+                c = Correspondences(rows[:, 0:3], rows[:, 3:6], rows[:, 6:9], rows[:, 9:12], float(overlap))
+            yield float(overlap), c
+
+
+def alignment_inputs(entry: CacheEntry, frames: np.ndarray) -> tuple[np.ndarray, list[tuple[float, Correspondences | None]]]:
+    """The alignment errors (N, 3) and, per scan, (overlap, correspondences or None), all in memory."""
+    return alignment_errors(entry, frames), list(iter_feedback(entry))
 
 
 def _adapt_config(config: FusionConfig):  # noqa: ANN202
@@ -115,12 +133,14 @@ def compute(ctx: StageContext) -> None:
     assert frames is not None and stamps is not None
     n = len(frames)
     pairs = slice(1, n)  # pair t is (scan t-1, scan t); scan 0 has no motion
-    errors = feedback = None
+    errors = alignment = None
     if config.fusion == "inaf":
-        errors, feedback = alignment_inputs(_needed(ctx, "alignment", "INAF gates on the alignment errors"), frames)
+        alignment = _needed(ctx, "alignment", "INAF gates on the alignment errors")
+        errors = alignment_errors(alignment, frames)
     inputs = (None if icp is None else icp[pairs], None if dl is None else dl[pairs], None if base is None else base[pairs])
-    if feedback is not None and ctx.config.adapt:
-        prediction, adaptation = predict_adapting(model, *inputs, errors[pairs], feedback[1:], _adapt_config(ctx.config))
+    if alignment is not None and ctx.config.adapt:
+        feedback = itertools.islice(iter_feedback(alignment), 1, None)  # streamed alongside the pairs
+        prediction, adaptation = predict_adapting(model, *inputs, errors[pairs], feedback, _adapt_config(ctx.config))
         ctx.output.meta["adaptation"] = adaptation
     else:
         prediction = predict_sequence(model, *inputs, errors=None if errors is None else errors[pairs])

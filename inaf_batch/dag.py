@@ -192,9 +192,13 @@ def plan(
 
 
 def release_free_memory() -> None:
-    """Hands the heap that a finished stage freed back to the system (glibc's malloc_trim): a
-    stage's buffers fragment the heap, and without it each stage starts from the last one's
-    high-water mark, so the run's peak grows with the number of stages and the drive's length."""
+    """Hands the heap that a finished stage freed back to the system (glibc's malloc_trim, and
+    Arrow's pool, whose mimalloc keeps a read's pages): a stage's buffers fragment the heap, and
+    without it each stage starts from the last one's high-water mark, so the run's peak grows with
+    the number of stages and the drive's length."""
+    import pyarrow as pa
+
+    pa.default_memory_pool().release_unused()
     global _MALLOC_TRIM
     if _MALLOC_TRIM is None:
         try:

@@ -22,7 +22,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from inaf_batch.cache import CacheEntry, pid_alive
-from inaf_batch.dag import StageRecord
+from inaf_batch.dag import StageRecord, release_free_memory
 from inaf_batch.errors import InputError
 from inaf_batch.evaluation.report import metrics_markdown, plot_segment_errors, plot_top_view
 from inaf_batch.evaluation.trajectory_io import write_kitti, write_tum
@@ -117,6 +117,7 @@ def export_run(
         manifest["trajectory_frame"] = scans.meta.get("gt_frame") or "sensor"
         odometry = entries.get("odometry") if trajectory_stage != "odometry" else None
         _export_trajectory(out, scans, entries[trajectory_stage], odometry, entries.get("map"))
+        release_free_memory()  # else the map's Open3D import lands on top of the trajectory's high-water mark
         manifest["outputs"] = ["trajectory_kitti.txt", "trajectory_tum.txt", "trajectory.parquet", "result.mcap"]
     metrics_entry = entries.get("metrics")
     if metrics_entry is not None and metrics_entry.meta.get("metrics") is not None:
@@ -124,6 +125,7 @@ def export_run(
         metrics["fps"] = throughput(records, metrics["frames"])
         edges = entries["backend"].meta.get("loop_edges") if "backend" in entries else None
         _export_metrics(out, metrics, scans, entries[trajectory_stage], context.get("title", "run"), edges)
+        release_free_memory()
         manifest.setdefault("outputs", []).extend(["metrics.json", "metrics.md", "trajectory.png"])
         manifest["metrics"] = {k: metrics[k] for k in ("t_err_pct", "r_err_deg_per_100m", "ate_rmse_m", "fps")}
     if "map" in entries:
@@ -183,12 +185,24 @@ def _export_trajectory(out: Path, scans: CacheEntry, trajectory: CacheEntry, odo
     before = None if odometry is None else _estimate(scans, odometry)[1]
     points = None
     if cloud is not None:  # map points from the first scan's sensor frame into the trajectory's
-        table_map = cloud.read_table()
-        xyz = np.column_stack([table_map.column(c).to_numpy() for c in ("x", "y", "z")]).astype(np.float64)
-        to_reference = poses[0] @ np.asarray(scans.meta["sensor_to_gt"], dtype=np.float64).reshape(4, 4)
-        points = np.column_stack([xyz @ to_reference[:3, :3].T + to_reference[:3, 3], table_map.column("intensity").to_numpy()])
+        points = _map_in(cloud, poses[0] @ np.asarray(scans.meta["sensor_to_gt"], dtype=np.float64).reshape(4, 4))
     _atomic(out / "result.mcap", lambda tmp: write_result_mcap(stamps, poses, tmp, frame_id=f"inaf_{frame}", odometry_poses=before,
                                                                map_points=points))  # its own staging lies beside tmp: removed if killed
+
+
+def _map_in(cloud: CacheEntry, to_reference: np.ndarray) -> np.ndarray:
+    """(M, 4) float32 x, y, z, intensity of the map moved by ``to_reference``, in float64 and then
+    cast as the mcap writer casts: only these are held while it makes its own copies of the cloud,
+    and each float64 temporary is freed once used."""
+    table = cloud.read_table()
+    xyz = np.column_stack([table.column(c).to_numpy() for c in ("x", "y", "z")]).astype(np.float64)
+    moved = xyz @ to_reference[:3, :3].T
+    del xyz
+    moved += to_reference[:3, 3]
+    points = np.empty((len(moved), 4), dtype=np.float32)
+    points[:, :3] = moved  # float64 -> float32 as np.asarray(..., dtype=np.float32) casts
+    points[:, 3] = table.column("intensity").to_numpy()
+    return points
 
 
 def _export_map(out: Path, cloud: CacheEntry) -> list[str]:
@@ -196,10 +210,11 @@ def _export_map(out: Path, cloud: CacheEntry) -> list[str]:
     import open3d as o3d
 
     table = cloud.read_table()
-    xyz = np.column_stack([table.column(c).to_numpy() for c in ("x", "y", "z")]).astype(np.float32)
     pcd = o3d.t.geometry.PointCloud()
-    pcd.point.positions = o3d.core.Tensor(xyz)
+    # the tensors copy what they are given: no table and no numpy copy of the cloud are kept beside them
+    pcd.point.positions = o3d.core.Tensor(np.column_stack([table.column(c).to_numpy() for c in ("x", "y", "z")]).astype(np.float32, copy=False))
     pcd.point.intensity = o3d.core.Tensor(table.column("intensity").to_numpy().astype(np.float32).reshape(-1, 1))
+    del table
     written = []
     for name in ("map.ply", "map.pcd"):
         def write(tmp: Path) -> None:

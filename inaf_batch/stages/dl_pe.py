@@ -21,7 +21,7 @@ from inaf_batch.stages.tables import optional_list_column
 @dataclass(frozen=True)
 class DlPeConfig:
     weights: str = "dl_pe"  # a shipped checkpoint's name or a .pt path
-    batch_size: int = 16  # image pairs per CNN call
+    batch_size: int = 4  # image pairs per CNN call: as fast as 16 a call on 2 cores, and its activations take 48 MiB, not 169
 
     def __post_init__(self) -> None:
         if self.batch_size < 1:

@@ -222,10 +222,13 @@ class ScanContextDatabase:
     by brute force meanwhile, so the ring-key stage is exact at every query.
     """
 
-    def __init__(self, config: ScanContextConfig = ScanContextConfig()) -> None:
+    def __init__(self, config: ScanContextConfig = ScanContextConfig(), capacity: int = 64) -> None:
+        """``capacity``: entries to make room for at once, e.g. the drive's frame count. The arrays
+        double when it runs out, and each doubling holds the old and the new copy (15 kB an entry:
+        at 4,096 entries a 180 MiB step in the run's peak); the room is zero pages until written."""
         self.config = config
         r, s = config.rings, config.sectors
-        cap = 64
+        cap = max(1, int(capacity))
         self._n = 0
         self._frames = np.zeros(cap, dtype=np.int64)
         self._descs = np.zeros((cap, r, s), dtype=np.float32)

@@ -67,7 +67,8 @@ def compute(ctx: StageContext) -> None:
 
     c: LoopsConfig = ctx.config
     database = ScanContextDatabase(ScanContextConfig(rings=c.rings, sectors=c.sectors, max_radius=c.max_radius,
-                                                     exclude_recent=c.exclude_recent, candidates=c.candidates, tree_every=c.tree_every))
+                                                     exclude_recent=c.exclude_recent, candidates=c.candidates, tree_every=c.tree_every),
+                                   capacity=ctx.inputs["ingest"].rows)
     check = VerifyConfig(voxel_size=c.verify_voxel, min_fitness=c.min_fitness, max_rmse=c.max_rmse)
     odometry = poses_column(ctx.inputs["odometry"].read_table(columns=["pose"]), "pose")
     travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(odometry[:, :3, 3], axis=0), axis=1))])

@@ -42,6 +42,7 @@ class Measured:
     peak_rss_mb: float
     frames: int
     metrics: dict
+    stages: tuple[dict, ...] = ()  # the run's manifest.json: each stage's compute and wait seconds and peak RSS
 
     @property
     def fps(self) -> float:
@@ -70,7 +71,8 @@ def run_pipeline(root: Path, sequence: str, pipeline: str, work: Path, frames: i
     if frame_range:
         command += ["--frames", frame_range]
     seconds, rss = measure(command)
-    return Measured(command, seconds, rss, frames, json.loads((out / "metrics.json").read_text()))
+    stages = tuple(json.loads((out / "manifest.json").read_text())["stages"])
+    return Measured(command, seconds, rss, frames, json.loads((out / "metrics.json").read_text()), stages)
 
 
 def run_kiss(root: Path, sequence: str, work: Path, frames: int, frame_range: str | None = None) -> Measured:
@@ -148,6 +150,33 @@ def _f(value, digits: int = 3) -> str:
     return "n/a" if value is None else f"{value:.{digits}f}"
 
 
+def stage_table(runs: list[tuple[str, Measured]]) -> list[str]:
+    """Where the time goes: each stage's own compute ms a frame per run (what it waited on a streamed
+    partner in brackets), and its peak RSS in the last run."""
+    if not runs:
+        return []
+    names = [stage["name"] for stage in runs[-1][1].stages]
+    lines = ["## Where the time goes", "",
+             "Each stage's own compute, in ms a frame (in brackets: the time it waited for a streamed partner, not counted), "
+             "from the runs' `manifest.json`; peak RSS is the process's peak when the stage ended.", "",
+             "| stage | " + " | ".join(f"{label}, ms a frame" for label, _ in runs) + f" | {runs[-1][0]}, peak RSS MiB |",
+             "| --- | " + " | ".join("---:" for _ in runs) + " | ---: |"]
+    for name in names:
+        cells = []
+        for _, m in runs:
+            stage = next((s for s in m.stages if s["name"] == name), None)
+            if stage is None:
+                cells.append("")
+                continue
+            wait = stage.get("wait_seconds") or 0.0
+            cells.append(f"{1000 * stage['compute_seconds'] / m.frames:.1f}" + (f" ({1000 * wait / m.frames:.1f})" if wait else ""))
+        last = next(s for s in runs[-1][1].stages if s["name"] == name)
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {_f(last.get('peak_rss_mib'), 0)} |")
+    totals = [f"{1000 * sum(s['compute_seconds'] for s in m.stages) / m.frames:.1f}" for _, m in runs]
+    lines += [f"| all stages | " + " | ".join(totals) + " | |", ""]
+    return lines
+
+
 def write_results(path: Path, args: argparse.Namespace, accuracy: list[tuple[str, str, Measured]],
                   memory: list[tuple[str, Measured]], rerun: tuple[Measured, float], started: float) -> None:
     lines = ["# Benchmark results", "",
@@ -160,13 +189,17 @@ def write_results(path: Path, args: argparse.Namespace, accuracy: list[tuple[str
              "reading the .bin files to its poses. Accuracy: KITTI's t_err (%) and r_err (deg/100 m) over all segments, "
              "ATE RMSE in m. `inaf` is the default pipeline: both branches, INAF, the LSTM head, loop closure and the map.", "",
              "## Throughput and accuracy", "",
-             "| drive | method | frames | frames/s | ratio to KISS-ICP | peak RSS MiB | t_err % | r_err deg/100m | ATE m |",
-             "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+             "| drive | method | frames | frames/s | ratio to KISS-ICP | frames/s, stages only | peak RSS MiB | t_err % | r_err deg/100m | ATE m |",
+             "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     kiss_fps = {drive: m.fps for drive, method, m in accuracy if method == "KISS-ICP"}
     for drive, method, m in accuracy:
-        lines.append(f"| {drive} | {method} | {m.frames} | {m.fps:.2f} | {m.fps / kiss_fps[drive]:.2f} | {m.peak_rss_mb:.0f} | "
+        lines.append(f"| {drive} | {method} | {m.frames} | {m.fps:.2f} | {m.fps / kiss_fps[drive]:.2f} | {_f(m.metrics.get('fps'), 2)} | {m.peak_rss_mb:.0f} | "
                      f"{_f(m.metrics.get('t_err_pct'))} | {_f(m.metrics.get('r_err_deg_per_100m'))} | {_f(m.metrics.get('ate_rmse_m'))} |")
-    lines += ["", "The real KITTI frames are ten: too short for a KITTI segment (t_err needs 100 m), so only ATE is defined.", "",
+    lines += ["", "The real KITTI frames are ten: too short for a KITTI segment (t_err needs 100 m), so only ATE is defined, and "
+              "too few for a rate: the process's start (imports, planning, plots) outweighs them. \"Stages only\" is the run's "
+              "own clock (frames over the stages' summed compute seconds, as metrics.json reports it).", "",
+              *stage_table([(f"{drive}, {method}", m) for drive, method, m in accuracy if method == "inaf"]
+                           + [(f"{m.frames} frames, inaf", m) for method, m in memory if method == "inaf" and m.frames == max(x.frames for _, x in memory)]),
               "## Memory against sequence length", "",
               "| run | frames | peak RSS MiB | MiB per 1,000 frames over the 500-frame run | frames/s | loops accepted |",
               "| --- | ---: | ---: | ---: | ---: | ---: |"]
@@ -183,10 +216,15 @@ def write_results(path: Path, args: argparse.Namespace, accuracy: list[tuple[str
     geometric = [m.fps / kiss_fps[d] for d, method, m in accuracy if method == "icp"]
     inaf_fps = [m.fps for _, method, m in accuracy if method == "inaf"]
     peak = inaf_long.peak_rss_mb
-    lines += [f"- geometric pipeline at least 1.0x KISS-ICP's frames/s: {', '.join(f'{r:.2f}x' for r in geometric)} - "
-              f"{'met' if min(geometric) >= 1.0 else 'not met'}",
-              f"- `inaf` at least 10 frames/s on 2 cores: {', '.join(f'{f:.2f}' for f in inaf_fps)} - {'met' if min(inaf_fps) >= 10 else 'not met'}",
-              f"- peak memory under 2 GB on the {inaf_long.frames}-frame drive: {peak:.0f} MiB - {'met' if peak < 2048 else 'not met'}",
+    inaf_memory = sorted((m for method, m in memory if method == "inaf"), key=lambda m: m.frames)
+    slope = ((inaf_memory[-1].peak_rss_mb - inaf_memory[-2].peak_rss_mb) / (inaf_memory[-1].frames - inaf_memory[-2].frames) * 1000
+             if len(inaf_memory) > 1 else float("nan"))
+    lines += [f"- `icp` at least 1.5x KISS-ICP's frames/s: {', '.join(f'{r:.2f}x' for r in geometric)} (real 10 frames, simulated 09, 10) - "
+              f"{'met' if min(geometric[1:] or geometric) >= 1.5 else 'not met'} on the simulated drives",
+              f"- `inaf` at least 10 frames/s on 2 cores: {', '.join(f'{f:.2f}' for f in inaf_fps)} - {'met' if min(inaf_fps[1:] or inaf_fps) >= 10 else 'not met'} on the simulated drives",
+              f"- peak memory at or under 1 GiB on the {inaf_long.frames}-frame drive: {peak:.0f} MiB - {'met' if peak <= 1024 else 'not met'}",
+              f"- memory growing by at most 20 MiB per 1,000 frames ({inaf_memory[-2].frames if len(inaf_memory) > 1 else '-'} to "
+              f"{inaf_long.frames} frames): {slope:.0f} MiB - {'met' if slope <= 20 else 'not met'}",
               f"- backend-only re-run at least 20x faster than cold: {ratio:.1f}x - {'met' if ratio >= 20 else 'not met'}", "",
               "## Commands", "", "```"]
     for m in [m for _, _, m in accuracy] + [m for _, m in memory] + [cold]:

@@ -16,6 +16,8 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
+import pyarrow as pa
+
 from inaf_batch.cache import CacheEntry, CacheStore, EntryWriter
 from inaf_batch.code_digest import code_digest
 from inaf_batch.config import Pipeline, build_section, stable_hash
@@ -196,8 +198,6 @@ def release_free_memory() -> None:
     Arrow's pool, whose mimalloc keeps a read's pages): a stage's buffers fragment the heap, and
     without it each stage starts from the last one's high-water mark, so the run's peak grows with
     the number of stages and the drive's length."""
-    import pyarrow as pa
-
     pa.default_memory_pool().release_unused()
     global _MALLOC_TRIM
     if _MALLOC_TRIM is None:

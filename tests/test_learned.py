@@ -239,14 +239,14 @@ def test_adaptation_lowers_the_alignment_error_of_pairs_never_trained_on(trained
     least as well and better on some, the gate stays within its bound, and reset restores it."""
     from inaf_batch.nn.adapt import AdaptConfig, OnlineAdapter
     from inaf_batch.registration.alignment import alignment_energy, alignment_errors_torch
-    from inaf_batch.stages.fusion import alignment_inputs
+    from inaf_batch.stages.fusion import iter_feedback
     from inaf_batch.train.odometry import encoder_features
 
     model = load_learned(trained_inaf)
     drive = load_drive(drive_root, "01", cache, with_images=True, with_errors=True)
     planned, _, store, _ = inaf_batch.plan_run(drive_root, sequence="01", pipeline="features", cache_dir=cache)
     alignment = store.lookup("alignment", {p.stage.name: p.key for p in planned}["alignment"])
-    _, feedback = alignment_inputs(alignment, np.arange(FRAMES))
+    feedback = list(iter_feedback(alignment))
     theta = encoder_features(model, [drive])[0]
     config = AdaptConfig(steps=3)
     adapter = OnlineAdapter(list(model.net.fusion.gate_parameters()), config)

@@ -2,10 +2,11 @@
 
 KISS-ICP's structure with a point-to-plane objective; ``register_frame`` is:
 
-1. **preprocess** - drop returns outside ``[min_range, max_range]``;
-2. **downsample** - first point per voxel at ``map_voxel_factor * voxel_size``
-   (the points added to the map) and, from those, at
-   ``source_voxel_factor * voxel_size`` (the points registered);
+1. **select** - the returns within ``[min_range, max_range]``, then the first
+   point per voxel at ``map_voxel_factor * voxel_size`` (the points added to the
+   map; :meth:`ScanToMapOdometry.map_point_indices`, so that a caller can deskew
+   only those) and, from those, at ``source_voxel_factor * voxel_size`` (the
+   points registered);
 3. **predict** - constant velocity: ``pose_{t-1} @ relative_{t-1}``, scaled by the
    ratio of the times between the stamps where they are given (a dropped frame: twice it);
 4. **register** - robust (IRLS) Gauss-Newton point-to-plane ICP of the source
@@ -26,8 +27,8 @@ every call (``KDTreeFlann`` on a 37k-point map: ~11 ms against ~3 ms for
 ``o3d.t.pipelines.registration.icp`` took ~48 ms per frame, Open3D's voxel
 downsampling ~4 ms against ~2 ms for :func:`.voxel_map.voxel_down_sample`.
 So the Gauss-Newton iterations run in numpy (a 6x6 solve on a few thousand
-correspondences, einsum reductions in a fixed order) against one cKDTree per
-frame, and the whole pipeline is bit-deterministic.
+correspondences, einsum reductions in a fixed order) against the map's
+cKDTrees, and the whole pipeline is bit-deterministic.
 
 Input points are ``(N, 3)`` (extra columns are ignored) float32/float64 in the
 sensor frame; poses are 4x4 float64 with world = frame 0.
@@ -363,16 +364,9 @@ class ScanToMapOdometry:
         self.frames = 0
 
     # ----------------------------------------------------------------- steps
-    def preprocess(self, points: np.ndarray) -> np.ndarray:
-        """Sensor points with ``min_range <= |p| <= max_range``, (N',3).
-
-        float32 input stays float32 here (the float64 conversion happens on
-        the ~10x fewer downsampled points); non-finite returns are dropped.
-        """
-        pts = _xyz(points)
-        return np.take(pts, self._in_range(pts), axis=0)
-
     def _in_range(self, pts: np.ndarray) -> np.ndarray:
+        """Indices of the (N,3) points with ``min_range <= |p| <= max_range``; float32 stays float32
+        (the float64 conversion happens on the ~10x fewer points the map takes)."""
         x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
         r2 = x * x
         r2 += y * y
@@ -387,12 +381,6 @@ class ScanToMapOdometry:
         pts = _xyz(points)
         near = self._in_range(pts)
         return near[voxel_first_indices(pts[near], self.config.map_voxel_factor * self.config.voxel_size)]
-
-    def downsample(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(points for the map, points to register), both sensor frame."""
-        v = self.config.voxel_size
-        for_map = voxel_down_sample(frame, self.config.map_voxel_factor * v)
-        return for_map, self._source(for_map)
 
     def _source(self, for_map: np.ndarray) -> np.ndarray:
         return voxel_down_sample(for_map, self.config.source_voxel_factor * self.config.voxel_size)

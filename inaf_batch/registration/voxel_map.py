@@ -418,12 +418,12 @@ class VoxelHashMap:
         out = np.zeros((len(points), k), dtype=np.int64)
         if k == 0 or not self._parts():
             return out
-        rows, todo, asked = self._query(points, k, radius), np.arange(len(points)), k
+        rows = self._query(points, k, radius)
+        if not self._removed:
+            return rows
+        todo, asked = np.arange(len(points)), k
         while True:
             alive = (rows != 0) & (self._state[rows] != _REMOVED)
-            if not self._removed:
-                out[todo] = rows[:, :k]
-                return out
             front = np.argsort(~alive, axis=1, kind="stable")[:, :k]
             out[todo] = np.take_along_axis(np.where(alive, rows, 0), front, axis=1)
             # short of k and every place filled: more may lie beyond

@@ -94,11 +94,6 @@ def iter_feedback(entry: CacheEntry, batch_size: int = FEEDBACK_BATCH) -> Iterat
             yield float(overlap), c
 
 
-def alignment_inputs(entry: CacheEntry, frames: np.ndarray) -> tuple[np.ndarray, list[tuple[float, Correspondences | None]]]:
-    """The alignment errors (N, 3) and, per scan, (overlap, correspondences or None), all in memory."""
-    return alignment_errors(entry, frames), list(iter_feedback(entry))
-
-
 def _adapt_config(config: FusionConfig):  # noqa: ANN202
     from inaf_batch.nn.adapt import AdaptConfig
 

@@ -206,22 +206,14 @@ def _map_in(cloud: CacheEntry, to_reference: np.ndarray) -> np.ndarray:
 
 
 def _export_map(out: Path, cloud: CacheEntry) -> list[str]:
-    """map.ply and map.pcd (Open3D, with intensity) from the map stage's table."""
-    import open3d as o3d
+    """map.ply and map.pcd (with intensity) from the map stage's table, straight from its columns."""
+    from inaf_batch.io.clouds import FIELDS, write_pcd, write_ply
 
-    table = cloud.read_table()
-    pcd = o3d.t.geometry.PointCloud()
-    # the tensors copy what they are given: no table and no numpy copy of the cloud are kept beside them
-    pcd.point.positions = o3d.core.Tensor(np.column_stack([table.column(c).to_numpy() for c in ("x", "y", "z")]).astype(np.float32, copy=False))
-    pcd.point.intensity = o3d.core.Tensor(table.column("intensity").to_numpy().astype(np.float32).reshape(-1, 1))
-    del table
+    table = cloud.read_table(columns=list(FIELDS))
+    columns = [table.column(name).to_numpy() for name in FIELDS]  # float32 without nulls: views of the table
     written = []
-    for name in ("map.ply", "map.pcd"):
-        def write(tmp: Path) -> None:
-            if not o3d.t.io.write_point_cloud(str(tmp), pcd):
-                raise OSError(f"Open3D could not write {tmp}")
-
-        _atomic(out / name, write)
+    for name, write in (("map.ply", write_ply), ("map.pcd", write_pcd)):
+        _atomic(out / name, lambda tmp: write(tmp, columns))  # noqa: B023 (called at once)
         written.append(name)
     return written
 

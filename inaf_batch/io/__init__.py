@@ -1,0 +1,1 @@
+"""Output file formats, written without the libraries that read them."""

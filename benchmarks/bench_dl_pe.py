@@ -1,5 +1,6 @@
 """DL-PE on its own: the `dl_pe` pipeline's accuracy on held-out drives beside `icp`, its motion
-while the car stands, and its inference milliseconds a pair on 2 cores, range image included.
+while the car stands, how far it departs from `icp` on the real KITTI scans, and its inference
+milliseconds a pair on 2 cores, range image included.
 
     .venv/bin/python benchmarks/bench_dl_pe.py --drive urban-09=ROOT:09 --drive tunnel=ROOT2:00 [--weights PT]
 
@@ -30,6 +31,7 @@ from inaf_batch.sources.kitti import read_bin
 from inaf_batch.weights import resolve
 
 from bench_inference import REAL, per_frame_ms  # noqa: E402 - the benchmarks folder is the script's own
+from bench_learned import positions  # noqa: E402
 
 def kitti_poses(path: Path) -> np.ndarray:
     rows = np.loadtxt(path).reshape(-1, 3, 4)
@@ -65,6 +67,18 @@ def accuracy(label: str, root: Path, sequence: str, weights: Path, work: Path) -
         if pipeline == "dl_pe":
             row[pipeline] |= standing_motion(out / "trajectory_kitti.txt", root / "poses" / f"{sequence}.txt")
     return row
+
+
+def real_departure(weights: Path, work: Path) -> dict[str, float]:
+    """How far `dl_pe` departs from `icp` on the real KITTI scans, as a share of `icp`'s path."""
+    xyz = {}
+    for pipeline in ("icp", "dl_pe"):
+        overrides = {} if pipeline == "icp" else {"dl_pe.weights": str(weights), "fusion.weights": str(weights)}
+        inaf_batch.run(REAL, sequence="00", pipeline=pipeline, out=work / f"real-{pipeline}", cache_dir=work / "cache", overrides=overrides)
+        xyz[pipeline] = positions(work / f"real-{pipeline}")
+    path = float(np.linalg.norm(np.diff(xyz["icp"], axis=0), axis=1).sum())
+    departure = float(np.linalg.norm(xyz["dl_pe"] - xyz["icp"], axis=1).max())
+    return {"path_m": path, "max_departure_m": departure, "departure_pct_of_path": 100 * departure / path}
 
 
 def inference(weights: Path, repeat: int) -> dict[str, float]:
@@ -103,6 +117,7 @@ def main() -> None:
             label, _, rest = spec.partition("=")
             root, _, sequence = rest.rpartition(":")
             rows.append(accuracy(label, Path(root), sequence, weights, Path(tmp)))
+        real = real_departure(weights, Path(tmp))
     timing = inference(weights, args.repeat)
     lines = ["| drive | `icp` t_err % / r_err | `dl_pe` t_err % / r_err | standing frames | max motion standing |", "|---|---|---|---|---|"]
     for r in rows:
@@ -110,11 +125,13 @@ def main() -> None:
         fmt = lambda m: f"{m['t_err_pct']:.2f} / {m['r_err_deg_per_100m']:.2f}" if m["t_err_pct"] is not None else "n/a"  # noqa: E731
         still = f"{d['standing_max_cm']:.2f} cm / {d['standing_max_deg']:.3f} deg" if d.get("standing_frames") else "-"
         lines.append(f"| {r['drive']} | {fmt(i)} | {fmt(d)} | {d.get('standing_frames', 0)} | {still} |")
+    lines += ["", f"Real KITTI 00, frames 1-10: `dl_pe` departs from `icp` by at most {real['max_departure_m']:.3f} m, "
+              f"{real['departure_pct_of_path']:.1f} % of the {real['path_m']:.1f} m path."]
     lines += ["", f"Inference, 2 threads, median of {args.repeat} (ms a pair):", ""]
     lines += [f"- {name}: {ms:.2f}" for name, ms in timing.items()]
     print("\n".join(lines))
     if args.json:
-        args.json.write_text(json.dumps({"drives": rows, "inference_ms": timing, "weights": str(weights)}, indent=2))
+        args.json.write_text(json.dumps({"drives": rows, "real_departure": real, "inference_ms": timing, "weights": str(weights)}, indent=2))
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Trains the shipped checkpoints (inaf_batch/weights/{icp_qe,dl_pe,direct,attention,inaf}.pt) from nothing:
 # simulates urban drives along the real KITTI 00-08 motion (300 frames each, 04 whole, 01 on the highway),
-# two tunnels and a suburban drive (sequences 11-13), then trains icp_qe, dl_pe, and direct, attention and
+# a tunnel, two stop-and-go tunnels and a suburban drive (sequences 11-14), then trains icp_qe, dl_pe, and direct, attention and
 # inaf (which fuse dl_pe's frozen encoder), and copies the best checkpoints into inaf_batch/weights/.
 # Resumes where it stopped. DEVICE=cuda trains on a GPU.
 #   scripts/train_weights.sh [WORK_DIR]     (default out/train)
@@ -15,11 +15,12 @@ for spec in 00:100:400 01:100:400 02:100:400 03:100:400 04:0:271 05:100:400 06:1
   IFS=: read -r seq first last <<< "$spec"
   [ -f "$DATA/poses/$seq.txt" ] || $CLI simulate --trajectory "kitti:$seq" --frames "$first:$last" --seed 1 --out "$DATA"
 done
-# Held out of all of these: seeds 2 and up, KITTI 09 and 10, and the tunnels' frames past 300 at other seeds.
+# Held out of all of these: KITTI 09 and 10, the urban seeds 2 and up, and the tunnels at seeds 6 and up.
 [ -f "$DATA/poses/11.txt" ] || $CLI simulate --trajectory corridor --frames 0:300 --seed 3 --sequence 11 --out "$DATA"
 [ -f "$DATA/poses/12.txt" ] || $CLI simulate --trajectory stop-and-go --scene corridor --frames 0:300 --seed 4 --sequence 12 --out "$DATA"
 [ -f "$DATA/poses/13.txt" ] || $CLI simulate --trajectory kitti:05 --scene suburban --frames 500:800 --seed 1 --sequence 13 --out "$DATA"
-common=(--data "$DATA" --train 00-08,11-13 --cache-dir "$WORK/cache" --device "${DEVICE:-cpu}")
+[ -f "$DATA/poses/14.txt" ] || $CLI simulate --trajectory stop-and-go --scene corridor --frames 0:300 --seed 5 --sequence 14 --out "$DATA"
+common=(--data "$DATA" --train 00-08,11-14 --cache-dir "$WORK/cache" --device "${DEVICE:-cpu}")
 $CLI train "${common[@]}" --pipeline icp_qe --out "$WORK/icp_qe"
 $CLI train "${common[@]}" --pipeline dl_pe --out "$WORK/dl_pe" --window 8 --batch-size 2 --epochs 8 --patience 3
 for name in direct attention inaf; do  # the fusions, on dl_pe's frozen encoder

@@ -10,7 +10,8 @@ import torch
 
 from inaf_batch.geometry.range_image import RangeImageConfig, project
 from inaf_batch.nn.pose import se3_from_vector, vector_from_se3
-from inaf_batch.nn.range_flow import CELL, THETA_DIM, Projection, RangeFlowEncoder, cell_points, gauss_newton, refine
+from inaf_batch.nn.range_flow import (CELL, THETA_DIM, Projection, RangeFlowEncoder, cell_points, gauss_newton,
+                                      point_information, refine)
 from inaf_batch.train.range_flow import FlowLossConfig, FlowTrainable, flow_loss, match_targets
 
 
@@ -49,6 +50,61 @@ def test_gauss_newton_leaves_an_unconstrained_axis_at_zero_and_says_so() -> None
     assert abs(float(found[0])) < 1e-3  # no motion along the axis: nothing showed it
     assert (found[1:] - vector_from_se3(motion)[0, 1:]).abs().max() < 1e-3  # the rest is exact
     assert float(info[0, 0, 0]) < 1e-6 * float(info[0, 1, 1])
+
+
+def _tunnel_walls(n: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Points ``(1, n, 3)`` on the two walls of a tunnel along x, and their normals."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(n, generator=g) * 40 - 20
+    left = torch.rand(n, generator=g) < 0.5
+    q = torch.stack([x, torch.where(left, 3.0, -3.0), torch.rand(n, generator=g) * 4 - 1.7], -1)[None]
+    normal = torch.zeros_like(q)
+    normal[0, :, 1] = torch.where(left, -1.0, 1.0)
+    return q, normal
+
+
+def test_a_match_spread_along_a_wall_informs_only_across_it() -> None:
+    """Candidates evenly along x: the point term keeps its weight across (y, z) and loses it
+    along x; one sure candidate keeps ``a I``."""
+    along = torch.zeros(1, 1, 9, 3)
+    along[..., 0] = torch.linspace(-2.0, 2.0, 9)
+    uniform = torch.full((1, 1, 9), 1 / 9)
+    info = point_information(uniform, along, (uniform[..., None] * along).sum(2), torch.full((1, 1), 2.0), torch.tensor(0.3))[0, 0]
+    assert float(info[0, 0]) < 0.06 * 2.0 and torch.allclose(info[1:, 1:], 2.0 * torch.eye(2, dtype=info.dtype))
+    sure = torch.zeros(1, 1, 9)
+    sure[..., 4] = 1.0
+    info = point_information(sure, along, along[:, :, 4], torch.full((1, 1), 2.0), torch.tensor(0.3))[0, 0]
+    assert torch.allclose(info, 2.0 * torch.eye(3, dtype=info.dtype))
+
+
+def test_the_adjugate_inverse_agrees_with_lu() -> None:
+    from inaf_batch.nn.range_flow import _symmetric_inverse
+
+    g = torch.randn(500, 3, 3, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    spd = g @ g.transpose(1, 2) + 0.01 * torch.eye(3, dtype=torch.float64)
+    torch.testing.assert_close(_symmetric_inverse(spd), torch.linalg.inv(spd), rtol=1e-9, atol=1e-9)
+
+
+def test_unsure_matches_ahead_of_their_cells_do_not_move_a_standing_car() -> None:
+    """In a plain tunnel every candidate along the wall fits, and their mean lies ahead: a
+    point term taken at face value drives the car forward; weighed by the match's spread, with
+    the prior of no motion, it stands."""
+    q, normal = _tunnel_walls(800, seed=2)
+    ahead = q.clone()
+    ahead[..., 0] += 0.5  # the biased expected points, with the car standing
+    a, b = torch.full((1, 800), 1.0), torch.full((1, 800), 1.0)
+    naive, _ = gauss_newton(q, ahead, normal, a, b)
+    assert float(naive[0, 0, 3]) > 0.45
+    spread = torch.zeros(1, 800, 3, 3, dtype=torch.float64)
+    spread[..., 0, 0] = 9.0  # (3 m)^2 along the wall
+    spread[..., 2, 2] = 1.0
+    s2 = 0.09
+    informed = a.double()[..., None, None] * s2 * torch.linalg.inv(spread + s2 * torch.eye(3, dtype=torch.float64))
+    prior = torch.full((1, 6), 200.0)
+    solved, _ = gauss_newton(q, ahead, normal, informed, b, prior=prior)
+    assert float(solved[0, :3, 3].abs().max()) < 0.03 and float((solved[0, :3, :3] - torch.eye(3)).abs().max()) < 1e-3
+    prior_alone, _ = gauss_newton(q, ahead, normal, a, b, prior=prior)  # sure matches outweigh the prior
+    assert float(prior_alone[0, 0, 3]) > 0.35
 
 
 def test_cells_stand_for_their_blocks_first_return() -> None:

@@ -18,8 +18,11 @@ Per pair (previous image A, current image B, both ``(8, H, W)`` in
    over A's points is B's cell's expected point in A's frame;
 3. a small head gives each match two weights, point-to-point (``a``) and along the surface
    normal (``b``): a lamp pins all three axes, a plain wall only its normal;
-4. Gauss-Newton from the identity minimises ``sum a |T q - p|^2 + b (R n . (T q - p))^2`` over
-   the motion ``T`` (current frame to previous, the training target's convention);
+4. Gauss-Newton from the identity minimises ``sum (T q - p)^T A (T q - p) + b (R n . (T q - p))^2``
+   over the motion ``T`` (current frame to previous, the training target's convention), with
+   ``A = a s^2 (C + s^2 I)^-1`` from the match's covariance ``C`` over its candidates: on a plain
+   wall every candidate fits, so the match says where the wall is and not where along it; and a
+   learned prior holds at rest what no match shows (a car standing in a plain tunnel);
 5. a refinement (:func:`refine`) moves each point by that motion into A's image and takes the
    plane of the pixel it lands on instead of the soft match's: cells are 4 degrees wide, and a
    soft match between them is pulled toward zero motion (trained without it, the solve saw 87 %
@@ -44,7 +47,8 @@ from torch import Tensor, nn
 from inaf_batch.nn.encoders import CircularConv2d, ResidualBlock, _norm, _Normalized, make_activation
 from inaf_batch.nn.pose import hat, so3_exp, vector_from_se3
 
-__all__ = ["CELL", "THETA_DIM", "FlowOutput", "Projection", "RangeFlowEncoder", "cell_points", "gauss_newton", "refine"]
+__all__ = ["CELL", "THETA_DIM", "FlowOutput", "Projection", "RangeFlowEncoder", "cell_points", "gauss_newton", "point_information",
+           "refine"]
 
 CELL = (2, 4)  # rows, columns of a feature cell in image pixels
 THETA_DIM = 16
@@ -147,17 +151,22 @@ def _costs(cur: Tensor, prev: Tensor, rows: int, cols: int) -> Tensor:
 
 
 def _gauss_newton_step(x: Tensor, point_targets: Tensor, a: Tensor, plane_points: Tensor, plane_normals: Tensor, b: Tensor,
-                       ridge: float) -> tuple[Tensor, Tensor]:
-    """One step ``(dt, dphi)`` ``(B, 6)`` of ``sum a |x - p|^2 + b (m . (x - s))^2`` at the current
-    points ``x``, and the information matrix ``(B, 6, 6)`` there (translation first)."""
-    batch = x.shape[0]
+                       ridge: float, prior: Tensor | None = None, motion: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """One step ``(dt, dphi)`` ``(B, 6)`` of ``sum (x - p)^T A (x - p) + b (m . (x - s))^2`` at the
+    current points ``x``, and the information matrix ``(B, 6, 6)`` there (translation first).
+
+    ``a``: ``(B, N)`` (``A = a I``) or ``(B, N, 3, 3)``. ``prior``: ``(B, 6)`` information of a
+    zero-motion prior, added with the current ``motion`` ``(B, 6)``: what no match shows stays still."""
     eye3 = torch.eye(3, dtype=x.dtype, device=x.device)
     J = torch.cat([eye3.expand(x.shape[:-1] + (3, 3)), -hat(x)], dim=-1)  # (B, N, 3, 6): d x / d (dt, dphi)
     Jm = torch.cat([plane_normals, torch.cross(x, plane_normals, dim=-1)], dim=-1)  # m^T J
-    rows, point_w = J.reshape(batch, -1, 6), a.repeat_interleave(3, dim=1)  # the three rows of each point
-    info = (rows * point_w[..., None]).transpose(1, 2) @ rows + (Jm * b[..., None]).transpose(1, 2) @ Jm
+    AJ = a[..., None, None] * J if a.ndim == 2 else a @ J
+    info = torch.einsum("bnki,bnkj->bij", J, AJ) + (Jm * b[..., None]).transpose(1, 2) @ Jm
     plane_r = (plane_normals * (x - plane_points)).sum(-1)
-    grad = ((rows * point_w[..., None]) * (x - point_targets).reshape(batch, -1, 1)).sum(1) + (Jm * (b * plane_r)[..., None]).sum(1)
+    grad = torch.einsum("bnki,bnk->bi", AJ, x - point_targets) + (Jm * (b * plane_r)[..., None]).sum(1)
+    if prior is not None:
+        info = info + torch.diag_embed(prior)
+        grad = grad + prior * motion
     scale = info.diagonal(dim1=1, dim2=2).mean(-1).clamp_min(1e-12)
     step = -torch.linalg.solve(info + ridge * scale[:, None, None] * torch.eye(6, dtype=x.dtype, device=x.device), grad)
     return step, info
@@ -174,22 +183,31 @@ def _matrix(R: Tensor, t: Tensor) -> Tensor:
     return T
 
 
+def _motion_vector(R: Tensor, t: Tensor) -> Tensor:
+    """``(t, phi)`` ``(B, 6)`` of the current estimate, for the zero-motion prior."""
+    return vector_from_se3(_matrix(R, t))
+
+
 def gauss_newton(points: Tensor, targets: Tensor, normals: Tensor, a: Tensor, b: Tensor, iterations: int = 3,
-                 ridge: float = 1e-6) -> tuple[Tensor, Tensor]:
-    """The motion ``T`` minimising ``sum a |T q - p|^2 + b (R n . (T q - p))^2`` from the identity.
+                 ridge: float = 1e-6, prior: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """The motion ``T`` minimising ``sum (T q - p)^T A (T q - p) + b (R n . (T q - p))^2`` from the
+    identity, plus ``xi^T diag(prior) xi`` on the motion's ``xi = (t, phi)`` where ``prior`` is given.
 
     ``points`` q, ``targets`` p, ``normals`` n (at q, current frame: rotated with the estimate):
-    ``(B, N, 3)``; ``a``, ``b``: ``(B, N)``. Solved in float64 with a ridge of ``ridge`` times the
-    mean diagonal (a direction nothing constrains stays at zero motion). Returns ``T`` ``(B, 4, 4)``
-    and the information matrix ``(B, 6, 6)`` (translation first) of the last step."""
+    ``(B, N, 3)``; ``a``: ``(B, N)`` (``A = a I``) or ``(B, N, 3, 3)``; ``b``: ``(B, N)``. Solved in
+    float64 with a ridge of ``ridge`` times the mean diagonal (a direction nothing constrains stays at
+    zero motion). Returns ``T`` ``(B, 4, 4)`` and the information matrix ``(B, 6, 6)`` (translation
+    first) of the last step."""
     q, p, n = points.double(), targets.double(), normals.double()
     a, b = a.double(), b.double()
+    prior = None if prior is None else prior.double()
     R = torch.eye(3, dtype=q.dtype, device=q.device).expand(q.shape[0], 3, 3)
     t = torch.zeros(q.shape[0], 3, dtype=q.dtype, device=q.device)
     info = torch.zeros(q.shape[0], 6, 6, dtype=q.dtype, device=q.device)
     for _ in range(iterations):
         x = q @ R.transpose(1, 2) + t[:, None]
-        step, info = _gauss_newton_step(x, p, a, p, n @ R.transpose(1, 2), b, ridge)
+        motion = None if prior is None else _motion_vector(R, t)
+        step, info = _gauss_newton_step(x, p, a, p, n @ R.transpose(1, 2), b, ridge, prior, motion)
         R, t = _apply(step, R, t)
     return _matrix(R, t), info
 
@@ -217,13 +235,15 @@ def _pixel_index(x: Tensor, projection: Projection) -> tuple[Tensor, Tensor]:
 
 
 def refine(points: Tensor, start: Tensor, previous: Tensor, projection: Projection, point_targets: Tensor, a: Tensor, b: Tensor,
-           iterations: int = 3, gate: float = 1.0, ridge: float = 1e-6) -> tuple[Tensor, Tensor]:
+           iterations: int = 3, gate: float = 1.0, ridge: float = 1e-6, prior: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """Gauss-Newton from ``start`` with the plane terms found where each moved point lands in the
     previous image ``(B, 8, H, W)`` (that pixel's point and normal, within ``gate`` metres), the
-    point terms toward the learned matches as before. Surfaces pin the motion to the pixel;
-    along what they leave free (a tunnel's axis) the learned matches keep it."""
+    point terms toward the learned matches as before (``a`` as in :func:`gauss_newton`). Surfaces
+    pin the motion to the pixel; along what they leave free (a tunnel's axis) the learned matches
+    and the prior keep it."""
     q, p = points.double(), point_targets.double()
     a, b = a.double(), b.double()
+    prior = None if prior is None else prior.double()
     flat = previous.flatten(2).transpose(1, 2).double()  # (B, H W, 8)
     R, t = start[:, :3, :3], start[:, :3, 3]
     info = torch.zeros(q.shape[0], 6, 6, dtype=q.dtype, device=q.device)
@@ -235,9 +255,32 @@ def refine(points: Tensor, start: Tensor, previous: Tensor, projection: Projecti
         surface, normal = pixel[..., _XYZ], pixel[..., _NORMAL]
         near = inside & (pixel[..., _RANGE] > 0) & (normal.abs().sum(-1) > 0)
         near = near & (torch.linalg.vector_norm(x - surface, dim=-1) < gate)
-        step, info = _gauss_newton_step(x, p, a, surface, normal, b * near, ridge)
+        motion = None if prior is None else _motion_vector(R, t)
+        step, info = _gauss_newton_step(x, p, a, surface, normal, b * near, ridge, prior, motion)
         R, t = _apply(step, R, t)
     return _matrix(R, t), info
+
+
+def point_information(probs: Tensor, candidates: Tensor, expected: Tensor, a: Tensor, scale: Tensor) -> Tensor:
+    """``a s^2 (C + s^2 I)^-1`` ``(B, N, 3, 3)`` float64: the point weight ``a`` ``(B, N)`` over the
+    match covariance ``C`` (of ``candidates`` ``(B, N, D, 3)`` under ``probs`` ``(B, N, D)`` about
+    their mean ``expected``), softened by the resolution ``s`` (a sharp match keeps ``a I``)."""
+    centred = candidates - expected[..., None, :]
+    covariance = (centred * probs[..., None]).transpose(-1, -2) @ centred  # float32: its rounding is far below s^2
+    s2 = scale.double().square()
+    eye = torch.eye(3, dtype=torch.float64, device=covariance.device)
+    return a.double()[..., None, None] * s2 * _symmetric_inverse(covariance.double() + s2 * eye)
+
+
+def _symmetric_inverse(m: Tensor) -> Tensor:
+    """Inverses of symmetric positive definite 3 x 3 matrices ``(..., 3, 3)`` by their adjugates
+    (a batched LU over thousands of 3 x 3 matrices costs several times more)."""
+    a, b, c = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
+    d, e, f = m[..., 1, 1], m[..., 1, 2], m[..., 2, 2]
+    ca, cb, cc = d * f - e * e, c * e - b * f, b * e - c * d
+    ce, cf, ci = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * ca + b * cb + c * cc
+    return torch.stack([ca, cb, cc, cb, ce, cf, cc, cf, ci], dim=-1).reshape(m.shape) / det[..., None, None]
 
 
 class RangeFlowEncoder(_Normalized):
@@ -267,7 +310,18 @@ class RangeFlowEncoder(_Normalized):
         layers.append(nn.Conv2d(feat, feat, 1))
         self.features = nn.Sequential(*layers)
         self.log_temperature = nn.Parameter(torch.tensor(math.log(10.0)))
+        # A match's spread over its candidates is how unsure it is, and along which directions: a
+        # plain wall's candidates all fit, so its expected point lies anywhere along the wall (and,
+        # farther cells spreading wider, ahead of the cell). Each point term is weighed by the
+        # inverse of that covariance, softened by a learned resolution, so such a match holds only
+        # its wall's normal; and a learned prior keeps at rest what no match shows.
+        self.log_match_scale = nn.Parameter(torch.tensor(math.log(0.3)))  # m
+        self.log_prior = nn.Parameter(torch.zeros(6))  # information of zero motion, per (t, phi) axis
         self.weight_head = nn.Sequential(nn.Conv2d(feat + 3, 32, 1), make_activation(activation), nn.Conv2d(32, 2, 1))
+
+    def _point_information(self, probs: Tensor, cand_xyz: Tensor, expected: Tensor, a: Tensor) -> Tensor:
+        flat = lambda x: x.flatten(1, 2)  # (B, h, w, ...) -> (B, N, ...)  # noqa: E731
+        return point_information(flat(probs), flat(cand_xyz), flat(expected), a, self.log_match_scale.exp())
 
     def describe(self, image: Tensor) -> Tensor:
         """Unit-length features ``(B, F, H/2, W/4)`` of single images ``(B, 8, H, W)``. Both halves of
@@ -316,10 +370,13 @@ class RangeFlowEncoder(_Normalized):
         weights = F.softplus(self.weight_head(torch.cat([cur_features, stats], dim=1))) * matched[:, None]
         w = weights.flatten(2).transpose(1, 2)  # (B, N, 2)
         points, targets = cur_xyz.flatten(1, 2), expected.flatten(1, 2)
-        coarse, info = gauss_newton(points, targets, cur_normal.flatten(1, 2), w[..., 0], w[..., 1], self.iterations)
+        A = self._point_information(probs, cand_xyz, expected, w[..., 0])
+        prior = self.log_prior.exp().double().expand(points.shape[0], 6)
+        coarse, info = gauss_newton(points, targets, cur_normal.flatten(1, 2), A, w[..., 1], self.iterations, prior=prior)
         T = coarse
         if self.projection is not None:
-            T, info = refine(points, coarse, previous.float(), self.projection, targets, w[..., 0], w[..., 1], self.iterations)
+            T, info = refine(points, coarse, previous.float(), self.projection, targets, A, w[..., 1], self.iterations,
+                             prior=prior)
         count = matched.flatten(1).sum(1).clamp_min(1).double()
         theta = torch.cat([
             vector_from_se3(T),

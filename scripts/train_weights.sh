@@ -22,7 +22,7 @@ done
 [ -f "$DATA/poses/14.txt" ] || $CLI simulate --trajectory stop-and-go --scene corridor --frames 0:300 --seed 5 --sequence 14 --out "$DATA"
 common=(--data "$DATA" --train 00-08,11-14 --cache-dir "$WORK/cache" --device "${DEVICE:-cpu}")
 $CLI train "${common[@]}" --pipeline icp_qe --out "$WORK/icp_qe"
-$CLI train "${common[@]}" --pipeline dl_pe --out "$WORK/dl_pe" --window 8 --batch-size 2 --epochs 8 --patience 3
+$CLI train "${common[@]}" --pipeline dl_pe --out "$WORK/dl_pe" --window 8 --batch-size 2 --epochs 16 --patience 3
 for name in direct attention inaf; do  # the fusions, on dl_pe's frozen encoder
   $CLI train "${common[@]}" --pipeline "$name" --out "$WORK/$name" --encoder "$WORK/dl_pe/dl_pe.pt"
 done

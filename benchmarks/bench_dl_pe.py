@@ -31,7 +31,7 @@ from inaf_batch.sources.kitti import read_bin
 from inaf_batch.weights import resolve
 
 from bench_inference import REAL, per_frame_ms  # noqa: E402 - the benchmarks folder is the script's own
-from bench_learned import positions  # noqa: E402
+from bench_learned import departure, positions  # noqa: E402
 
 def kitti_poses(path: Path) -> np.ndarray:
     rows = np.loadtxt(path).reshape(-1, 3, 4)
@@ -54,13 +54,17 @@ def standing_motion(trajectory: Path, ground_truth: Path) -> dict[str, float | i
             "standing_max_deg": float(angle(moved).max())}
 
 
+def _overrides(pipeline: str, weights: Path) -> dict[str, str]:
+    return {} if pipeline == "icp" else {"dl_pe.weights": str(weights), "fusion.weights": str(weights)}
+
+
 def accuracy(label: str, root: Path, sequence: str, weights: Path, work: Path) -> dict:
     row: dict = {"drive": label}
     for pipeline in ("icp", "dl_pe"):
-        overrides = {} if pipeline == "icp" else {"dl_pe.weights": str(weights), "fusion.weights": str(weights)}
         out = work / f"{label}-{pipeline}"
         started = time.perf_counter()
-        result = inaf_batch.run(root, sequence=sequence, pipeline=pipeline, out=out, cache_dir=work / "cache", overrides=overrides)
+        result = inaf_batch.run(root, sequence=sequence, pipeline=pipeline, out=out, cache_dir=work / "cache",
+                                overrides=_overrides(pipeline, weights))
         metrics = result.metrics or {}
         row[pipeline] = {"t_err_pct": metrics.get("t_err_pct"), "r_err_deg_per_100m": metrics.get("r_err_deg_per_100m"),
                          "wall_s": time.perf_counter() - started}
@@ -73,12 +77,10 @@ def real_departure(weights: Path, work: Path) -> dict[str, float]:
     """How far `dl_pe` departs from `icp` on the real KITTI scans, as a share of `icp`'s path."""
     xyz = {}
     for pipeline in ("icp", "dl_pe"):
-        overrides = {} if pipeline == "icp" else {"dl_pe.weights": str(weights), "fusion.weights": str(weights)}
-        inaf_batch.run(REAL, sequence="00", pipeline=pipeline, out=work / f"real-{pipeline}", cache_dir=work / "cache", overrides=overrides)
+        inaf_batch.run(REAL, sequence="00", pipeline=pipeline, out=work / f"real-{pipeline}", cache_dir=work / "cache",
+                       overrides=_overrides(pipeline, weights))
         xyz[pipeline] = positions(work / f"real-{pipeline}")
-    path = float(np.linalg.norm(np.diff(xyz["icp"], axis=0), axis=1).sum())
-    departure = float(np.linalg.norm(xyz["dl_pe"] - xyz["icp"], axis=1).max())
-    return {"path_m": path, "max_departure_m": departure, "departure_pct_of_path": 100 * departure / path}
+    return departure(xyz["dl_pe"], xyz["icp"])
 
 
 def inference(weights: Path, repeat: int) -> dict[str, float]:

@@ -41,6 +41,14 @@ def positions(out: Path) -> np.ndarray:
     return rows[:, :, 3]
 
 
+def departure(xyz: np.ndarray, icp_xyz: np.ndarray) -> dict[str, float]:
+    """The largest distance between two trajectories' positions, in metres and as a share of
+    `icp`'s path."""
+    path = float(np.linalg.norm(np.diff(icp_xyz, axis=0), axis=1).sum())
+    largest = float(np.linalg.norm(xyz - icp_xyz, axis=1).max())
+    return {"path_m": path, "max_departure_m": largest, "departure_pct_of_path": 100 * largest / path}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, required=True)
@@ -64,11 +72,7 @@ def main() -> None:
             if pipeline == "icp":
                 icp_xyz = xyz
                 continue
-            path = float(np.linalg.norm(np.diff(icp_xyz, axis=0), axis=1).sum())
-            steps = np.linalg.norm(np.diff(xyz, axis=0), axis=1)
-            real[pipeline] = {"path_m": path, "max_departure_m": float(np.linalg.norm(xyz - icp_xyz, axis=1).max()),
-                              "departure_pct_of_path": float(100 * np.linalg.norm(xyz - icp_xyz, axis=1).max() / path),
-                              "mean_step_m": float(steps.mean())}
+            real[pipeline] = departure(xyz, icp_xyz) | {"mean_step_m": float(np.linalg.norm(np.diff(xyz, axis=0), axis=1).mean())}
     lines = ["| pipeline | " + " | ".join(f"{s} t_err % / r_err deg/100m / ATE m" for s in table["icp"]) + " | mean t_err / r_err | paper (test) |",
              "|---" * (len(table["icp"]) + 3) + "|"]
     for pipeline, per in table.items():

@@ -9,7 +9,7 @@ and CloudCompare read them (the tests read them back with Open3D).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import BinaryIO, Sequence
+from typing import Sequence
 
 import numpy as np
 
@@ -28,26 +28,25 @@ def _columns(columns: Sequence[np.ndarray]) -> list[np.ndarray]:
     return arrays
 
 
-def _write_points(stream: BinaryIO, columns: list[np.ndarray]) -> None:
-    """The columns interleaved as little-endian float32 records, ``_CHUNK`` points at a time."""
+def _write(path: Path | str, header: list[str], columns: list[np.ndarray]) -> None:
+    """The header's lines, then the columns interleaved as little-endian float32 records,
+    ``_CHUNK`` points at a time."""
     n = len(columns[0])
     buffer = np.empty((min(n, _CHUNK), len(columns)), dtype="<f4")
-    for start in range(0, n, _CHUNK):
-        stop = min(start + _CHUNK, n)
-        chunk = buffer[: stop - start]
-        for j, column in enumerate(columns):
-            chunk[:, j] = column[start:stop]
-        stream.write(memoryview(np.ascontiguousarray(chunk)).cast("B"))
+    with open(path, "wb") as stream:
+        stream.write(("\n".join(header) + "\n").encode("ascii"))
+        for start in range(0, n, _CHUNK):
+            chunk = buffer[: min(_CHUNK, n - start)]
+            for j, column in enumerate(columns):
+                chunk[:, j] = column[start : start + len(chunk)]
+            stream.write(memoryview(chunk).cast("B"))
 
 
 def write_ply(path: Path | str, columns: Sequence[np.ndarray]) -> None:
     """A ``binary_little_endian`` PLY of one vertex element with float x, y, z, intensity."""
     arrays = _columns(columns)
     header = ["ply", "format binary_little_endian 1.0", "comment written by inaf-batch", f"element vertex {len(arrays[0])}"]
-    header += [f"property float {name}" for name in FIELDS] + ["end_header"]
-    with open(path, "wb") as stream:
-        stream.write(("\n".join(header) + "\n").encode("ascii"))
-        _write_points(stream, arrays)
+    _write(path, header + [f"property float {name}" for name in FIELDS] + ["end_header"], arrays)
 
 
 def write_pcd(path: Path | str, columns: Sequence[np.ndarray]) -> None:
@@ -57,6 +56,4 @@ def write_pcd(path: Path | str, columns: Sequence[np.ndarray]) -> None:
     header = ["# .PCD v0.7 - Point Cloud Data file format", "VERSION 0.7", f"FIELDS {' '.join(FIELDS)}",
               "SIZE 4 4 4 4", "TYPE F F F F", "COUNT 1 1 1 1", f"WIDTH {n}", "HEIGHT 1", "VIEWPOINT 0 0 0 1 0 0 0",
               f"POINTS {n}", "DATA binary"]
-    with open(path, "wb") as stream:
-        stream.write(("\n".join(header) + "\n").encode("ascii"))
-        _write_points(stream, arrays)
+    _write(path, header, arrays)

@@ -84,25 +84,32 @@ def real_departure(weights: Path, work: Path) -> dict[str, float]:
 
 
 def inference(weights: Path, repeat: int) -> dict[str, float]:
-    """ms a pair as a stream runs it: the new scan's range image and features, the match with the
-    previous image's features, the head."""
+    """ms a pair on 2 threads. The pipeline's cost: the range image, then the `dl_pe` stage's
+    batches (its default of 4 pairs a call, each image described once), then the head. Beside it,
+    a stream's latency: one new image's features and its match with the previous one's, alone."""
+    from inaf_batch.stages.dl_pe import DlPeConfig
+
     torch.set_num_threads(2)
     model = load_learned(weights)
     encoder = model.encoder
     if not isinstance(encoder, RangeFlowEncoder):
         raise SystemExit(f"{weights}: not a flow DL-PE checkpoint")
+    pairs = DlPeConfig().batch_size
     scans = [read_bin(p) for p in sorted(REAL.glob("*.bin"))]
-    images = [torch.from_numpy(project(s, model.range_image).astype(np.float16)).float()[None] for s in scans[:2]]
+    images = torch.stack([torch.from_numpy(project(s, model.range_image).astype(np.float16)).float() for s in scans[: pairs + 1]])
     with torch.inference_mode():
-        features = [encoder.describe(image) for image in images]
-        theta = encoder.match(images[0], images[1], *features).theta
+        features = [encoder.describe(image[None]) for image in images[:2]]
+        theta = encoder.match(images[:1], images[1:2], *features).theta
         parts = {
             "range image": per_frame_ms(lambda: project(scans[1], model.range_image), repeat),
-            "features of the new image": per_frame_ms(lambda: encoder.describe(images[1]), repeat),
-            "matches and solve": per_frame_ms(lambda: encoder.match(images[0], images[1], *features), repeat),
+            f"dl_pe stage, batches of {pairs} pairs": per_frame_ms(lambda: encoder.sequence(images), repeat) / pairs,
             "head": per_frame_ms(lambda: model.net(None, theta.view(1, 1, -1)), repeat),
         }
-    return parts | {"total": sum(parts.values())}
+        latency = {
+            "one pair alone: features of the new image": per_frame_ms(lambda: encoder.describe(images[1:2]), repeat),
+            "one pair alone: matches and solve": per_frame_ms(lambda: encoder.match(images[:1], images[1:2], *features), repeat),
+        }
+    return parts | {"total": sum(parts.values())} | latency
 
 
 def main() -> None:

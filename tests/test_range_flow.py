@@ -212,18 +212,21 @@ def test_the_refinement_finds_a_turn_finer_than_a_cell_from_the_surfaces() -> No
     assert float(found[:2].abs().max()) < 0.05
 
 
-def test_the_correlation_and_its_own_backward_agree_with_autograd() -> None:
-    """Forward: each offset's dot products as a plain slice would give them; backward: gradcheck,
+@pytest.mark.parametrize("width", [9, 23, 30])
+def test_the_correlation_and_its_own_backward_agree_with_autograd(width: int) -> None:
+    """Forward: each offset's dot products as a plain slice would give them, for an image narrower
+    than one block of columns, one ending in a part block, and whole blocks; backward: gradcheck,
     the wrapped columns included (w is small against the window)."""
     from inaf_batch.nn.range_flow import _costs, _window
 
     torch.manual_seed(0)
-    cur = torch.randn(2, 5, 9, 4, dtype=torch.float64, requires_grad=True)
-    prev = torch.randn(2, 5, 9, 4, dtype=torch.float64, requires_grad=True)
+    cur = torch.randn(2, 5, width, 4, dtype=torch.float64, requires_grad=True)
+    prev = torch.randn(2, 5, width, 4, dtype=torch.float64, requires_grad=True)
     costs = _costs(cur, prev, 2, 3)
     padded = torch.nn.functional.pad(prev.permute(0, 3, 1, 2), (3, 3, 0, 0), mode="circular")
     padded = torch.nn.functional.pad(padded, (0, 0, 2, 2)).permute(0, 2, 3, 1)
     for d, (dr, dc) in enumerate(_window(2, 3)):
-        expected = (cur * padded[:, 2 + dr : 2 + dr + 5, 3 + dc : 3 + dc + 9]).sum(-1)
+        expected = (cur * padded[:, 2 + dr : 2 + dr + 5, 3 + dc : 3 + dc + width]).sum(-1)
         assert torch.allclose(costs[..., d], expected)
-    assert torch.autograd.gradcheck(lambda a, b: _costs(a, b, 2, 3), (cur, prev))
+    if width == 9:  # the backward does not depend on the blocks: one width suffices (gradcheck is slow)
+        assert torch.autograd.gradcheck(lambda a, b: _costs(a, b, 2, 3), (cur, prev))

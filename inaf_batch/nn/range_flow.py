@@ -110,21 +110,42 @@ def _pad_window(x: Tensor, rows: int, cols: int) -> Tensor:
     return F.pad(padded, (0, 0, rows, rows)).permute(0, 2, 3, 1).contiguous()
 
 
+_BLOCK = 10  # columns of current cells matched as one matrix product
+
+
+def _block_costs(cur: Tensor, padded: Tensor, rows: int, cols: int) -> Tensor:
+    """The correlation's values from channels-last ``cur`` ``(B, h, w, C)`` and ``padded``
+    (:func:`_pad_window` of the previous features). Each block of :data:`_BLOCK` current columns
+    is multiplied with the ``_BLOCK + 2 cols`` previous columns its windows cover, for each row
+    offset, and the window's diagonal band is read out with strides: a twofold excess of
+    products, but as matrix products, several times faster than elementwise ones (which write a
+    product tensor ``2 cols + 1`` times the size of the features)."""
+    b, h, w, c = cur.shape
+    k, blocks = 2 * cols + 1, -(-w // _BLOCK)
+    extra = blocks * _BLOCK - w  # zero columns to fill the last block, cut off at the end
+    cur = F.pad(cur, (0, 0, 0, extra))
+    padded = F.pad(padded, (0, 0, 0, extra))
+    bands = padded.unfold(1, h, 1).permute(0, 4, 1, 2, 3)  # (B, h, 2 rows + 1, W, C): row offset dr's band
+    spans = bands.unfold(3, _BLOCK + 2 * cols, _BLOCK)  # (B, h, R, blocks, C, _BLOCK + 2 cols)
+    products = torch.einsum("bhnic,bhrncj->bhnrij", cur.reshape(b, h, blocks, _BLOCK, c), spans)
+    s = products.stride()  # (B, h, blocks, R, _BLOCK, _BLOCK + 2 cols): column i's window starts at j = i
+    band = products.as_strided((b, h, blocks, _BLOCK, 2 * rows + 1, k), (s[0], s[1], s[2], s[4] + s[5], s[3], s[5]))
+    return band.reshape(b, h, blocks * _BLOCK, (2 * rows + 1) * k)[:, :, :w]
+
+
 class _Correlation(torch.autograd.Function):
     """Feature dot products ``(B, h, w, D)`` of each current cell with its previous candidates,
-    channels-last, a row offset at a time (its column offsets as one unfolded view: 3 times
-    faster than an offset at a time). Autograd through the slices of the padded map would fill a
-    zero gradient the size of the map for each; this backward accumulates in place."""
+    channels-last. The forward is a batched matrix product per block of :data:`_BLOCK` columns
+    against the block's widened band (:func:`_block_costs`). Autograd through the slices of the
+    padded map would fill a zero gradient the size of the map for each; this backward accumulates
+    in place."""
 
     @staticmethod
     def forward(ctx, cur: Tensor, prev: Tensor, rows: int, cols: int) -> Tensor:  # noqa: ANN001
-        h = cur.shape[1]
         padded = _pad_window(prev, rows, cols)
         ctx.save_for_backward(cur, padded)
         ctx.rows, ctx.cols = rows, cols
-        column = cur[..., None]  # (B, h, w, C, 1) against each row band's column windows (B, h, w, C, 2 cols + 1)
-        return torch.cat([(column * padded[:, rows + dr : rows + dr + h].unfold(2, 2 * cols + 1, 1)).sum(-2)
-                          for dr in range(-rows, rows + 1)], dim=-1)
+        return _block_costs(cur, padded, rows, cols)
 
     @staticmethod
     def backward(ctx, grad: Tensor):  # noqa: ANN001, ANN205
@@ -156,20 +177,38 @@ def _gauss_newton_step(x: Tensor, point_targets: Tensor, a: Tensor, plane_points
     current points ``x``, and the information matrix ``(B, 6, 6)`` there (translation first).
 
     ``a``: ``(B, N)`` (``A = a I``) or ``(B, N, 3, 3)``. ``prior``: ``(B, 6)`` information of a
-    zero-motion prior, added with the current ``motion`` ``(B, 6)``: what no match shows stays still."""
-    eye3 = torch.eye(3, dtype=x.dtype, device=x.device)
-    J = torch.cat([eye3.expand(x.shape[:-1] + (3, 3)), -hat(x)], dim=-1)  # (B, N, 3, 6): d x / d (dt, dphi)
-    Jm = torch.cat([plane_normals, torch.cross(x, plane_normals, dim=-1)], dim=-1)  # m^T J
-    AJ = a[..., None, None] * J if a.ndim == 2 else a @ J
-    info = torch.einsum("bnki,bnkj->bij", J, AJ) + (Jm * b[..., None]).transpose(1, 2) @ Jm
-    plane_r = (plane_normals * (x - plane_points)).sum(-1)
-    grad = torch.einsum("bnki,bnk->bi", AJ, x - point_targets) + (Jm * (b * plane_r)[..., None]).sum(1)
+    zero-motion prior, added with the current ``motion`` ``(B, 6)``: what no match shows stays still.
+
+    With ``J = [I, -[x]x]`` (``d x = dt - x cross dphi``) and ``W = A + b m m^T``, the information
+    is ``sum J^T W J`` and the gradient ``sum J^T g``, ``g = A (x - p) + b m (m . (x - s))``.
+    ``J^T`` applied to a 3-vector ``c`` is ``[c, x cross c]``, so both are sums of cross products:
+    no per-point 3 x 3 matrix products, which cost more in their overhead than in arithmetic."""
+    outer = b[..., None, None] * plane_normals[..., :, None] * plane_normals[..., None, :]
+    plane_r = (plane_normals * (x - plane_points)).sum(-1, keepdim=True)
+    if a.ndim == 2:
+        W = outer + torch.diag_embed(a[..., None].expand_as(x))
+        g = a[..., None] * (x - point_targets)
+    else:
+        W = outer + a
+        g = (a @ (x - point_targets)[..., None])[..., 0]
+    g = g + b[..., None] * plane_r * plane_normals
+    WJ = torch.cat([W, _cross(x[..., None, :], W)], dim=-1)  # rows of W J: [W_k, x cross W_k], (B, N, 3, 6)
+    info = torch.cat([WJ.sum(1), _cross(x[..., :, None], WJ, dim=-2).sum(1)], dim=1)
+    grad = torch.cat([g.sum(1), _cross(x, g).sum(1)], dim=-1)
     if prior is not None:
         info = info + torch.diag_embed(prior)
         grad = grad + prior * motion
     scale = info.diagonal(dim1=1, dim2=2).mean(-1).clamp_min(1e-12)
     step = -torch.linalg.solve(info + ridge * scale[:, None, None] * torch.eye(6, dtype=x.dtype, device=x.device), grad)
     return step, info
+
+
+def _cross(u: Tensor, v: Tensor, dim: int = -1) -> Tensor:
+    """``u x v`` along ``dim``, broadcast (``torch.cross`` on an expanded operand runs a slow
+    strided loop, and index lists copy: both many times longer here)."""
+    u0, u1, u2 = u.unbind(dim)
+    v0, v1, v2 = v.unbind(dim)
+    return torch.stack([u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0], dim=dim)
 
 
 def _apply(step: Tensor, R: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
@@ -244,14 +283,14 @@ def refine(points: Tensor, start: Tensor, previous: Tensor, projection: Projecti
     q, p = points.double(), point_targets.double()
     a, b = a.double(), b.double()
     prior = None if prior is None else prior.double()
-    flat = previous.flatten(2).transpose(1, 2).double()  # (B, H W, 8)
+    flat = previous.flatten(2)  # (B, 8, H W): gathered, then widened (only the N pixels the points land on)
     R, t = start[:, :3, :3], start[:, :3, 3]
     info = torch.zeros(q.shape[0], 6, 6, dtype=q.dtype, device=q.device)
     for _ in range(iterations):
         x = q @ R.transpose(1, 2) + t[:, None]
         with torch.no_grad():
             index, inside = _pixel_index(x, projection)
-        pixel = torch.gather(flat, 1, index[..., None].expand(-1, -1, flat.shape[-1]))
+        pixel = torch.gather(flat, 2, index[:, None].expand(-1, flat.shape[1], -1)).transpose(1, 2).double()
         surface, normal = pixel[..., _XYZ], pixel[..., _NORMAL]
         near = inside & (pixel[..., _RANGE] > 0) & (normal.abs().sum(-1) > 0)
         near = near & (torch.linalg.vector_norm(x - surface, dim=-1) < gate)

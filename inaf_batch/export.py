@@ -132,21 +132,28 @@ def export_run(
         manifest.setdefault("outputs", []).extend(_export_map(out, entries["map"]))
         manifest["map_frame"] = "sensor frame of the first scan"
     fusion = entries.get("fusion")
-    if fusion is not None and trajectory_stage is not None and _export_fusion_weights(out, fusion, entries[trajectory_stage], entries.get("alignment"), context.get("title", "run")):
-        manifest.setdefault("outputs", []).append("fusion_weights.png")
+    if fusion is not None and trajectory_stage is not None:
+        departures = _export_fusion_weights(out, fusion, entries[trajectory_stage], entries.get("alignment"), context.get("title", "run"))
+        if departures is not None:
+            manifest.setdefault("outputs", []).append("fusion_weights.png")
+        if departures:
+            manifest["gate_left_icp_forward"] = departures
     _write_text(out / "manifest.json", json.dumps(manifest, indent=2) + "\n")
     return manifest
 
 
-def _export_fusion_weights(out: Path, fusion: CacheEntry, trajectory: CacheEntry, alignment: CacheEntry | None, title: str) -> bool:
-    """fusion_weights.png when the fusion keeps per-branch weights (attention, INAF)."""
-    from inaf_batch.evaluation.report import notable_frames, plot_fusion_weights
+def _export_fusion_weights(out: Path, fusion: CacheEntry, trajectory: CacheEntry, alignment: CacheEntry | None,
+                           title: str) -> list[list[int]] | None:
+    """fusion_weights.png when the fusion keeps per-branch weights (attention, INAF); None when it
+    keeps none, else the frame spans where INAF's motion gate gave DL-PE most of the forward
+    motion (empty without a motion gate)."""
+    from inaf_batch.evaluation.report import gate_departures, notable_frames, plot_fusion_weights
     from inaf_batch.geometry.se3 import so3_log
 
     table = fusion.read_table(columns=["frame", "weights"])
     rows = table.column("weights").to_pylist()
     if all(r is None for r in rows[1:]) or len(rows) < 3:
-        return False
+        return None
     motion = trajectory.read_table(columns=["stamp", "relative"])
     relative = poses_column(motion, "relative")[1:]
     dt = np.maximum(np.diff(motion.column("stamp").to_numpy()), 1e-6)
@@ -157,9 +164,10 @@ def _export_fusion_weights(out: Path, fusion: CacheEntry, trajectory: CacheEntry
     if alignment is not None:
         error = fixed_values(alignment.read_table(columns=["errors"]), "errors", 3)[1:, 1]  # point-to-plane
     frames = table.column("frame").to_numpy()[1:]
+    departures = gate_departures(frames, weights[:, 2]) if weights.shape[1] >= 8 else []
     _atomic(out / "fusion_weights.png", lambda tmp: plot_fusion_weights(frames, weights, speed, yaw_rate, tmp, f"{title}: fusion weights",
                                                                        notable_frames(speed, yaw_rate, error)))
-    return True
+    return [list(span) for span in departures]
 
 
 def _estimate(scans: CacheEntry, trajectory: CacheEntry) -> tuple[pa.Table, np.ndarray, np.ndarray | None]:

@@ -260,7 +260,7 @@ def test_parameter_counts_of_the_fusions():
 # --------------------------------------------------------------------------- online adaptation
 
 
-def _adapting_drive(n: int = 12, m: int = 40):
+def _adapting_drive(n: int = 12, m: int = 40, motion_gate: bool = False):
     """A small INAF model whose head reacts to the gate, and n pairs with synthetic feedback."""
     import numpy as np
 
@@ -268,7 +268,8 @@ def _adapting_drive(n: int = 12, m: int = 40):
     from inaf_batch.registration.alignment import Correspondences
 
     torch.manual_seed(0)
-    cfg = small_config(fusion="inaf")
+    gated = {"range_encoder": "flow", "dl_dim": 16, "icp_in_dim": 18, "motion_gate": True}
+    cfg = small_config(fusion="inaf", **(gated if motion_gate else {}))
     model = LearnedOdometry(cfg, OdometryNet(cfg)).eval()
     with torch.no_grad():
         model.net.head.out.weight.normal_(0.0, 0.3)
@@ -283,8 +284,9 @@ def _adapting_drive(n: int = 12, m: int = 40):
         target = source + np.array([1.0, 0.0, 0.0]) + 0.01 * rng.normal(size=(m, 3))
         pairs = Correspondences(source, target, normals, normals, 0.9)
         feedback.append((0.9, pairs) if t % 5 else ((0.2, pairs) if t == 5 else (0.0, None)))
-    icp = rng.normal(size=(n, 10)).astype(np.float32)
-    dl = rng.normal(size=(n, 12)).astype(np.float32)
+    icp = rng.normal(size=(n, cfg.icp_in_dim)).astype(np.float32)
+    dl = rng.normal(size=(n, cfg.dl_dim)).astype(np.float32)
+    dl[:, :6] *= 0.05  # the flow encoder's first six are its motion, which the motion gate mixes in
     errors = np.exp(rng.uniform(-8, 0, size=(n, 3))).astype(np.float32)
     return model, icp, dl, base, errors, feedback
 
@@ -317,15 +319,17 @@ def _adapting_reference(model, icp, dl, base, errors, feedback, config):
     return outputs, results
 
 
-def test_predict_adapting_matches_the_whole_net_at_every_evaluation_bit_for_bit():
+@pytest.mark.parametrize("motion_gate", [False, True])
+def test_predict_adapting_matches_the_whole_net_at_every_evaluation_bit_for_bit(motion_gate: bool):
     """Computing the gate's inputs once per pair and reusing the adapter's evaluation as the
-    pair's prediction changes nothing: the same bits as running the whole net each time."""
+    pair's prediction changes nothing: the same bits as running the whole net each time (with
+    INAF's motion gate too, which mixes DL-PE's motion into the base)."""
     import numpy as np
 
     from inaf_batch.nn.adapt import AdaptConfig
     from inaf_batch.nn.bundle import predict_adapting
 
-    model, icp, dl, base, errors, feedback = _adapting_drive()
+    model, icp, dl, base, errors, feedback = _adapting_drive(motion_gate=motion_gate)
     trained = [p.detach().clone() for p in model.net.fusion.gate_parameters()]
     config = AdaptConfig(steps=3, step=1.0, max_drift=5.0, pull=0.0)  # kept, halved and failed steps, all three
     prediction, summary = predict_adapting(model, icp, dl, base, errors, feedback, config)
@@ -337,3 +341,107 @@ def test_predict_adapting_matches_the_whole_net_at_every_evaluation_bit_for_bit(
     for name in ("relative", "correction", "z", "weights"):
         expected = torch.cat([getattr(o, name)[0] for o in outputs]).numpy()
         assert np.array_equal(getattr(prediction, name), expected.astype(getattr(prediction, name).dtype)), name
+
+
+# --------------------------------------------------------------------------- INAF's motion gate
+
+
+def _gated_net(seed: int = 0) -> OdometryNet:
+    torch.manual_seed(seed)
+    return OdometryNet(small_config(fusion="inaf", range_encoder="flow", dl_dim=16, icp_in_dim=18, motion_gate=True))
+
+
+def _motion_pair(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """ICP's motions ``(1, n, 4, 4)``, DL-PE features ``(1, n, 16)`` (their motion first) and errors."""
+    from inaf_batch.nn.pose import se3_from_vector
+
+    g = torch.Generator().manual_seed(seed)
+    icp = se3_from_vector(0.1 * torch.randn(1, n, 6, generator=g, dtype=torch.float64))
+    dl = torch.randn(1, n, 16, generator=g)
+    dl[..., :6] *= 0.1
+    return icp, dl, torch.rand(1, n, 3, generator=g)
+
+
+def test_the_motion_gate_mixes_icp_and_dl_pe_axis_by_axis():
+    """With the gate saturated to DL-PE on the forward axis and to ICP elsewhere, and a head that
+    adds nothing, the motion is DL-PE's forward step and ICP's lateral, vertical and rotation."""
+    from inaf_batch.nn.pose import vector_from_se3
+
+    net = _gated_net()
+    with torch.no_grad():
+        last = net.fusion.motion_net[-1]
+        last.weight.zero_()
+        last.bias.copy_(torch.tensor([-30.0, 30.0, 30.0, 30.0, 30.0, 30.0]))
+        net.head.out.weight.zero_()
+        net.head.out.bias.zero_()
+    icp, dl, errors = _motion_pair(5)
+    out = net(torch.randn(1, 5, 18), dl, icp, errors=errors)
+    xi, xi_icp = vector_from_se3(out.relative), vector_from_se3(icp)
+    torch.testing.assert_close(xi[..., 0], dl[..., 0].double(), atol=1e-6, rtol=0)
+    torch.testing.assert_close(xi[..., 1:], xi_icp[..., 1:], atol=1e-6, rtol=0)
+    assert out.weights.shape == (1, 5, 8)  # both branches' mean gates, then ICP's share per axis
+    assert out.weights[..., 2].max() < 2e-6 and out.weights[..., 3:].min() > 1 - 2e-6  # squashed into (0, 1)
+
+
+def test_the_motion_gate_reads_quality_not_motion_and_is_refused_where_it_cannot_work():
+    """It reads ICP's fitness to eigenvalues and DL-PE's values after its motion: changing either
+    motion leaves it as it was."""
+    net = _gated_net()
+    icp, dl, errors = _motion_pair(4)
+    features = torch.randn(1, 4, 18)
+    moved_features, moved_dl = features.clone(), dl.clone()
+    moved_features[..., :8] += 1.0  # ICP's dual quaternion
+    moved_dl[..., :6] += 1.0  # DL-PE's motion
+    share = net(features, dl, icp, errors=errors).weights[..., 2:]
+    assert torch.equal(share, net(moved_features, moved_dl, icp, errors=errors).weights[..., 2:])
+    moved_features[..., 11] += 1.0  # an eigenvalue
+    assert not torch.equal(share, net(moved_features, moved_dl, icp, errors=errors).weights[..., 2:])
+    with pytest.raises(ValueError, match="motion_gate"):
+        small_config(fusion="attention", range_encoder="flow", dl_dim=16, icp_in_dim=18, motion_gate=True)
+    with pytest.raises(ValueError, match="motion_gate"):
+        small_config(fusion="inaf", dl_dim=64, icp_in_dim=18, motion_gate=True)  # the CNN has no motion to mix
+
+
+def test_the_motion_gate_is_left_out_of_the_online_adaptation():
+    """The alignment error cannot see along a degenerate axis, and ICP's own motion minimises it:
+    adapting the motion gate would pull it back to ICP. The adapter gets the feature gate only."""
+    net = _gated_net()
+    adapted = {id(p) for p in net.fusion.gate_parameters()}
+    assert adapted == {id(p) for p in net.fusion.gate_net.parameters()}
+    assert not adapted & {id(p) for p in net.fusion.motion_net.parameters()}
+
+
+def test_the_motion_gate_learns_to_leave_icp_along_its_degenerate_axis_only():
+    """Pairs where ICP's features flag a degenerate geometry and its forward motion stalls (a
+    tunnel), others where ICP is exact; DL-PE is noisy everywhere. Trained with the head frozen
+    at zero, the gate turns to DL-PE forward in the tunnel alone, and keeps ICP laterally."""
+    from inaf_batch.nn.pose import se3_from_vector, vector_from_se3
+
+    net = _gated_net(1)
+    net.head.requires_grad_(False)
+    with torch.no_grad():
+        net.head.out.weight.zero_()
+        net.head.out.bias.zero_()
+    g = torch.Generator().manual_seed(2)
+    n = 64
+    tunnel = torch.arange(n) % 2 == 1
+    truth = torch.zeros(n, 6, dtype=torch.float64)
+    truth[:, 0] = 0.5 + torch.rand(n, generator=g, dtype=torch.float64)
+    truth[:, 1] = 0.05 * torch.randn(n, generator=g, dtype=torch.float64)
+    icp_xi = truth.clone()
+    icp_xi[tunnel, 0] *= 0.1  # stalls along the axis
+    features = torch.randn(n, 18, generator=g)
+    features[:, 11] = torch.where(tunnel, -3.0, 3.0)  # the smallest eigenvalue of its normal matrix
+    dl = torch.randn(n, 16, generator=g)
+    dl[:, :6] = (truth + 0.05 * torch.randn(n, 6, generator=g, dtype=torch.float64)).float()
+    errors = torch.rand(n, 1, 3, generator=g)
+    optimiser = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=1e-2)
+    for _ in range(300):
+        out = net(features[:, None], dl[:, None], se3_from_vector(icp_xi)[:, None], errors=errors)
+        loss = (vector_from_se3(out.relative)[:, 0] - truth).square().sum(-1).mean()
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    share = out.weights[:, 0, 2:].detach()
+    assert share[tunnel, 0].median() < 0.1 < 0.8 < share[~tunnel, 0].median()  # forward: DL-PE in the tunnel, ICP outside
+    assert share[tunnel, 1].median() > 0.5  # lateral: ICP's, which is exact there too

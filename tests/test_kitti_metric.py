@@ -19,7 +19,9 @@ from inaf_batch.evaluation.ate_rpe import ate_rmse, rmse, rpe, rpe_rmse, umeyama
 from inaf_batch.evaluation.report import (
     SHORT_PATH_NOTE,
     compute_metrics,
+    gate_departures,
     metrics_markdown,
+    plot_fusion_weights,
     plot_segment_errors,
     plot_top_view,
 )
@@ -485,3 +487,22 @@ def test_plots_write_png_files(tmp_path):
         assert f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError):
         plot_top_view(gt, est, tmp_path / "bad.png", "bad", plane=("x", "w"))
+
+
+def test_gate_departures_are_the_spans_under_one_half_in_frame_numbers():
+    frames = np.arange(100, 112)
+    share = np.array([0.9, 0.4, 0.3, 0.6, 0.95, 0.1, 0.2, 0.2, 0.7, 0.9, 0.9, 0.3])
+    assert gate_departures(frames, share) == [(101, 102), (105, 107), (111, 111)]
+    assert gate_departures(frames, np.ones(12)) == []
+
+
+@pytest.mark.parametrize("columns", [2, 8])
+def test_the_fusion_weights_plot_takes_branch_weights_and_a_motion_gate(tmp_path, columns):
+    """Two columns: the branches' mean gates; eight: INAF's motion gate after them, on a panel of its own."""
+    n = 60
+    weights = np.full((n, columns), 0.95)
+    if columns == 8:
+        weights[20:40, 2] = 0.05  # DL-PE's forward motion on a tunnel straight
+    path = tmp_path / "w.png"
+    plot_fusion_weights(np.arange(n), weights, np.full(n, 10.0), np.zeros(n), path, "run", {"leaves ICP": 20})
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

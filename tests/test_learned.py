@@ -231,7 +231,8 @@ def test_inaf_pipeline_adapts_online_and_keeps_its_weights(trained_inaf, drive_r
     assert summary["mean_energy_after"] < summary["mean_energy_before"]  # on a drive it was not trained on
     assert "adaptation" not in entries[False].meta
     w = entries[True].read_table(columns=["weights"]).column("weights").to_pylist()
-    assert w[0] is None and all(len(row) == 2 and all(0 < v < 1 for v in row) for row in w[1:])
+    # the branches' mean gates, then the motion gate's six shares (this INAF fuses the flow DL-PE)
+    assert w[0] is None and all(len(row) == 8 and all(0 < v < 1 for v in row) for row in w[1:])
 
 
 def test_adaptation_lowers_the_alignment_error_of_pairs_never_trained_on(trained_inaf, drive_root, cache):

@@ -205,24 +205,53 @@ def notable_frames(speed: np.ndarray, yaw_rate: np.ndarray, alignment_error: np.
     return frames
 
 
+def gate_departures(frames: ArrayLike, share: ArrayLike, threshold: float = 0.5) -> list[tuple[int, int]]:
+    """Frame spans ``(first, last)`` (inclusive) where ``share`` (the motion gate's share of ICP in
+    one axis) stays under ``threshold``: where the fusion left ICP for DL-PE, in frame numbers."""
+    f, below = np.asarray(frames), np.asarray(share, dtype=np.float64) < threshold
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], below.astype(np.int8), [0]])))
+    return [(int(f[a]), int(f[b - 1])) for a, b in zip(edges[::2], edges[1::2])]
+
+
+MOTION_AXES = (("forward (x)", 0, "#9467bd"), ("lateral (y)", 1, "#8c564b"), ("yaw", 5, "#e377c2"))
+
+
 def plot_fusion_weights(frames: ArrayLike, weights: ArrayLike, speed: ArrayLike, yaw_rate: ArrayLike, path: str | Path,
                         title: str, marks: Mapping[str, int] | None = None, labels: tuple[str, str] = ("ICP-QE", "DL-PE")) -> None:
     """The fusion's per-branch weights over the drive, speed and yaw rate under them, with the
-    notable frames marked (the paper's mask figure)."""
+    notable frames marked (the paper's mask figure). Weights with 8 columns (INAF with a motion
+    gate) get a second panel: ICP's share of the motion along the forward and lateral axes and in
+    yaw, the rest being DL-PE's, with the spans where the forward share is under one half shaded."""
     f = np.asarray(frames)
     w = np.asarray(weights, dtype=np.float64)
-    fig = _new_figure(10.0, 7.0)
-    axes = [fig.add_subplot(3, 1, k + 1) for k in range(3)]
+    gated = w.shape[1] >= 8
+    fig = _new_figure(10.0, 9.0 if gated else 7.0)
+    rows = 4 if gated else 3
+    axes = [fig.add_subplot(rows, 1, k + 1) for k in range(rows)]
     for column, (label, colour) in enumerate(zip(labels, ("#1f77b4", "#d62728"))):
         axes[0].plot(f, w[:, column], color=colour, linewidth=1.0, label=f"w {label} (mean over features)")
     axes[0].set_ylabel("weight")
     axes[0].legend(loc="best")
     axes[0].set_title(title)
-    axes[1].plot(f, np.asarray(speed), color="black", linewidth=1.0)
-    axes[1].set_ylabel("speed [m/s]")
-    axes[2].plot(f, np.asarray(yaw_rate), color="#2ca02c", linewidth=1.0)
-    axes[2].set_ylabel("yaw rate [deg/s]")
-    axes[2].set_xlabel("frame")
+    if gated:
+        share = w[:, 2:8]
+        for label, axis, colour in MOTION_AXES:
+            axes[1].plot(f, share[:, axis], color=colour, linewidth=1.0, label=label)
+        spans = gate_departures(f, share[:, 0])
+        for first, last in spans:
+            axes[1].axvspan(first, last, color="#9467bd", alpha=0.12, linewidth=0)
+        longest = sorted(spans, key=lambda span: span[0] - span[1])[:4]  # the longest: flickers would crowd the title
+        named = ", ".join(f"{a}-{b}" for a, b in sorted(longest)) + (f" and {len(spans) - 4} shorter" if len(spans) > 4 else "")
+        axes[1].set_title(f"forward motion from DL-PE (ICP's share under 1/2) in frames {named}" if spans
+                          else "ICP's share of the forward motion stays above 1/2", fontsize=9)
+        axes[1].set_ylim(-0.02, 1.02)
+        axes[1].set_ylabel("ICP's share\nof the motion")
+        axes[1].legend(loc="best", fontsize=8)
+    axes[-2].plot(f, np.asarray(speed), color="black", linewidth=1.0)
+    axes[-2].set_ylabel("speed [m/s]")
+    axes[-1].plot(f, np.asarray(yaw_rate), color="#2ca02c", linewidth=1.0)
+    axes[-1].set_ylabel("yaw rate [deg/s]")
+    axes[-1].set_xlabel("frame")
     for name, index in (marks or {}).items():
         for ax in axes:
             ax.axvline(f[index], color="grey", linestyle="--", linewidth=0.8)

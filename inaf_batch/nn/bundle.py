@@ -199,22 +199,28 @@ class _Pair:
     theta_icp: torch.Tensor  # (1, 1, icp_dim), the ICP-QE encoder's output
     theta_dl: torch.Tensor  # (1, 1, dl_dim)
     errors: torch.Tensor  # (1, 1, error_dim), normalised (e')
+    motion: torch.Tensor | None  # (1, 1, 6) INAF's motion gate, when it has one
     base: torch.Tensor  # (1, 1, 4, 4) float64
+    dl_features: torch.Tensor  # (1, 1, dl_dim) as the dl_pe stage gave them (the motion gate mixes their motion)
 
     @classmethod
     def of(cls, model: LearnedOdometry, icp_features: Any, dl_features: Any, base: Any, errors: Any, t: int) -> "_Pair":
         import numpy as np
 
         row = lambda a, dtype: torch.as_tensor(np.array(a[t : t + 1]), dtype=dtype).unsqueeze(0)  # noqa: E731
+        dl = row(dl_features, torch.float32)
         with torch.no_grad(), _one_thread():
-            theta_icp, theta_dl = model.net.branch_features(row(icp_features, torch.float32), row(dl_features, torch.float32))
+            theta_icp, theta_dl = model.net.branch_features(row(icp_features, torch.float32), dl)
             normalized = model.net.fusion.prepare_errors(theta_icp, theta_dl, row(errors, torch.float32))
-        return cls(theta_icp, theta_dl, normalized, row(base, torch.float64))
+            quality = model.net.quality(row(icp_features, torch.float32), theta_dl) if model.config.motion_gate else None
+            motion = model.net.fusion.motion_share(normalized, quality)
+        return cls(theta_icp, theta_dl, normalized, motion, row(base, torch.float64), dl)
 
     def predict(self, model: LearnedOdometry, state: Any) -> NetOutput:
         """``model.net``'s output for this pair with the current gate: the same operations from the gate on."""
         with _one_thread():
-            return model.net.head_output(model.net.fusion.fuse(self.theta_icp, self.theta_dl, self.errors), self.base, state)
+            fused = model.net.fusion.fuse(self.theta_icp, self.theta_dl, self.errors, self.motion)
+            return model.net.head_output(fused, self.base, state, self.dl_features)
 
 
 def _adapt_pair(model: LearnedOdometry, adapter: OnlineAdapter, pair: _Pair, state: Any, overlap: float,

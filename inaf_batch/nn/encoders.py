@@ -98,8 +98,12 @@ class IcpQeEncoder(_Normalized):
     def forward(self, x: Tensor) -> Tensor:
         if x.shape[-1] != self.in_dim:
             raise ValueError(f"IcpQeEncoder expects {self.in_dim} features, got {x.shape[-1]}")
+        return self.net(self.normalized(x))
+
+    def normalized(self, x: Tensor) -> Tensor:
+        """The features as the MLP sees them: ``(x - mean) / std`` of the training set."""
         mean, std = self.input_mean.to(x.dtype), self.input_std.to(x.dtype)
-        return self.net((x - mean) / std)
+        return (x - mean) / std
 
 
 class CircularConv2d(nn.Conv2d):

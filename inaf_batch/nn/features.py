@@ -14,6 +14,7 @@ ICP_FEATURE_NAMES = (
     "iterations",
 )
 ICP_FEATURES = len(ICP_FEATURE_NAMES)
+ICP_QUALITY = slice(8, 17)  # fitness to the eigenvalues: how well the registration is determined, not the motion
 
 
 def icp_features(dual_quaternion: np.ndarray, fitness: np.ndarray, inlier_rmse: np.ndarray, correspondences: np.ndarray,

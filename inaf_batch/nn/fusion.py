@@ -20,10 +20,13 @@ __all__ = ["AttentionFusion", "DirectFusion", "Fusion", "FusionOutput", "InafFus
 
 
 class FusionOutput(NamedTuple):
-    """``z``: fused features ``(..., out_dim)``; ``weights``: ``(..., branches)`` or None."""
+    """``z``: fused features ``(..., out_dim)``; ``weights``: ``(..., branches)`` or None (INAF
+    with a motion gate appends ``motion``'s six); ``motion``: INAF's motion gate ``(..., 6)``, the
+    share of ICP's motion per axis ``(t, phi)`` in the base the head corrects, or None."""
 
     z: Tensor
     weights: Tensor | None
+    motion: Tensor | None = None
 
 
 class Fusion(nn.Module):
@@ -171,6 +174,19 @@ class InafFusion(Fusion):
     of the last forward, ``(..., icp_dim + dl_dim)`` and detached, is kept in :attr:`last_gate`
     for plotting; :meth:`gate` computes it for given errors without touching the statistics.
     :meth:`gate_parameters` are the parameters of ``f`` only, those the online adaptation updates.
+
+    Motion gate (``motion_gate > 0``, the number of quality values it reads): a second gating
+    network ``g`` (``error_dim + motion_gate -> gate_hidden -> 6``) on ``e'`` and the branches'
+    quality values (:meth:`OdometryNet.quality`: ICP's fitness, RMSE, correspondences and
+    normal-matrix eigenvalues, DL-PE's information and match statistics; not the motions, so that
+    it judges how well each branch is determined rather than what it reads) gives ``m = sigmoid(g)``,
+    ICP's share of the motion per axis ``(t, phi)`` of the sensor frame: the net's base motion is
+    ``m xi_ICP + (1 - m) xi_DL`` (:meth:`OdometryNet.head_output`), which the head then corrects.
+    Where ICP is degenerate (a tunnel's axis, seen in its normal matrix's eigenvalues and in
+    DL-PE's own information) the gate can turn to DL-PE along that axis alone and keep ICP's
+    rotation and lateral motion. It starts at ``sigmoid(gate_init)`` (ICP's motion, nearly) and
+    is not adapted online: the alignment error cannot see along a degenerate axis, and ICP's own
+    motion minimises it, so adapting it would only pull it back to ICP.
     """
 
     error_mean: Tensor
@@ -179,7 +195,7 @@ class InafFusion(Fusion):
 
     def __init__(self, icp_dim: int, dl_dim: int, error_dim: int = 3, out_dim: int = 128, gate_hidden: int = 32,
                  activation: str = "relu", momentum: float = 0.01, hidden: int = 128, depth: int = 1,
-                 gate_init: float = 3.0) -> None:
+                 gate_init: float = 3.0, motion_gate: int = 0) -> None:
         super().__init__()
         if not 0.0 < momentum <= 1.0:
             raise ValueError(f"momentum must be in (0, 1], got {momentum}")
@@ -194,6 +210,13 @@ class InafFusion(Fusion):
         with torch.no_grad():
             last.bias.fill_(gate_init)
         self.net = mlp(icp_dim + dl_dim, hidden, out_dim, depth, activation, out_activation=True)
+        self.motion_net: nn.Sequential | None = None
+        if motion_gate:
+            self.motion_net = mlp(error_dim + motion_gate, gate_hidden, 6, 1, activation, out_activation=False)
+            last = self.motion_net[-1]
+            assert isinstance(last, nn.Linear)
+            with torch.no_grad():
+                last.bias.fill_(gate_init)
         self.last_gate: Tensor | None = None
 
     def gate_parameters(self) -> list[nn.Parameter]:
@@ -228,13 +251,23 @@ class InafFusion(Fusion):
         return self._gate_of_normalized(self.normalize_errors(errors))
 
     def _gate_of_normalized(self, normalized: Tensor) -> Tensor:
-        return _GATE_EPS + (1.0 - 2.0 * _GATE_EPS) * torch.sigmoid(self.gate_net(normalized))
+        return _squash(torch.sigmoid(self.gate_net(normalized)))
 
     def forward(self, theta_icp: Tensor | None, theta_dl: Tensor | None,
-                errors: Tensor | None = None) -> FusionOutput:
+                errors: Tensor | None = None, quality: Tensor | None = None) -> FusionOutput:
         normalized = self.prepare_errors(theta_icp, theta_dl, errors)
         assert theta_icp is not None and theta_dl is not None
-        return self.fuse(theta_icp, theta_dl, normalized)
+        return self.fuse(theta_icp, theta_dl, normalized, self.motion_share(normalized, quality))
+
+    def motion_share(self, normalized: Tensor, quality: Tensor | None) -> Tensor | None:
+        """The motion gate ``m`` ``(..., 6)`` from ``e'`` and the branches' ``quality`` values (None
+        without a motion gate). It does not depend on the feature gate, so an adaptation's
+        evaluations share it."""
+        if self.motion_net is None:
+            return None
+        if quality is None:
+            raise ValueError("INAF's motion gate needs the branches' quality values (quality=...)")
+        return _squash(torch.sigmoid(self.motion_net(torch.cat([normalized, quality.to(normalized.dtype)], dim=-1))))
 
     def prepare_errors(self, theta_icp: Tensor | None, theta_dl: Tensor | None, errors: Tensor | None) -> Tensor:
         """The forward before the gate: the inputs checked, the statistics updated (in training
@@ -253,12 +286,20 @@ class InafFusion(Fusion):
             self._update_stats(log_e)
         return self.normalize_errors(errors)
 
-    def fuse(self, theta_icp: Tensor, theta_dl: Tensor, normalized: Tensor) -> FusionOutput:
-        """The forward from :meth:`prepare_errors`' ``e'`` on: the gate and what follows it. The
-        online adaptation re-runs only this part, since nothing before it depends on the gate."""
+    def fuse(self, theta_icp: Tensor, theta_dl: Tensor, normalized: Tensor, motion: Tensor | None = None) -> FusionOutput:
+        """The forward from :meth:`prepare_errors`' ``e'`` (and :meth:`motion_share`'s ``motion``)
+        on: the gate and what follows it. The online adaptation re-runs only this part, since
+        nothing before it depends on the gate."""
         w = self._gate_of_normalized(normalized)
         self.last_gate = w.detach()
         w_icp, w_dl = w.split([self.icp_dim, self.dl_dim], dim=-1)
         z = self.net(torch.cat([w_icp * theta_icp, w_dl * theta_dl], dim=-1))
         weights = torch.cat([w_icp.mean(dim=-1, keepdim=True), w_dl.mean(dim=-1, keepdim=True)], dim=-1)
-        return FusionOutput(z, weights)
+        if motion is not None:
+            weights = torch.cat([weights, motion], dim=-1)
+        return FusionOutput(z, weights, motion)
+
+
+def _squash(w: Tensor) -> Tensor:
+    """A sigmoid's output kept strictly inside (0, 1)."""
+    return _GATE_EPS + (1.0 - 2.0 * _GATE_EPS) * w

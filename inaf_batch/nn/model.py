@@ -15,12 +15,13 @@ import torch
 from torch import Tensor, nn
 
 from inaf_batch.nn.encoders import ACTIVATIONS, IcpQeEncoder, RangeImageEncoder
+from inaf_batch.nn.features import ICP_FEATURES, ICP_QUALITY
 from inaf_batch.nn.fusion import AttentionFusion, DirectFusion, Fusion, FusionOutput, InafFusion, SingleBranch
 from inaf_batch.nn.head import LstmHead, LstmState
-from inaf_batch.nn.pose import apply_correction, se3_from_vector
+from inaf_batch.nn.pose import apply_correction, se3_from_vector, vector_from_se3
 from inaf_batch.nn.range_flow import THETA_DIM, RangeFlowEncoder
 
-__all__ = ["BRANCHES", "FUSIONS", "ModelConfig", "NetOutput", "OdometryNet", "build_range_encoder", "count_parameters"]
+__all__ = ["BRANCHES", "FUSIONS", "ModelConfig", "NetOutput", "OdometryNet", "build_range_encoder", "count_parameters", "mixed_motion"]
 
 BRANCHES = ("icp", "dl")
 FUSIONS = ("direct", "single", "attention", "inaf")
@@ -41,7 +42,8 @@ class ModelConfig:
     eigenvalues (6), iterations. ``range_encoder``: the DL-PE branch, "cnn" (a ResNet regressing
     theta_DL) or "flow" (learned correspondences and a Gauss-Newton solve, whose theta_DL starts
     with the motion it found; ``dl_dim`` must then be its :data:`THETA_DIM`). ``base = "dl"``
-    corrects that motion.
+    corrects that motion. ``motion_gate`` (INAF with the flow encoder): the base is ICP's and
+    DL-PE's motions mixed per axis by INAF's motion gate (see :class:`InafFusion`).
     """
 
     branches: tuple[str, ...] = ("icp", "dl")
@@ -66,6 +68,7 @@ class ModelConfig:
     gate_hidden: int = 32
     error_dim: int = 3
     range_encoder: str = "cnn"
+    motion_gate: bool = False  # INAF only: mix ICP's and DL-PE's motions per axis (see InafFusion)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "branches", tuple(self.branches))
@@ -86,9 +89,15 @@ class ModelConfig:
             raise ValueError(f"the flow range encoder gives {THETA_DIM} values; dl_dim is {self.dl_dim}")
         if self.base == "dl" and not ("dl" in b and self.range_encoder == "flow"):
             raise ValueError("base 'dl' needs the dl branch with the flow range encoder")
+        if not isinstance(self.motion_gate, bool):
+            raise ValueError(f"motion_gate must be true or false, got {self.motion_gate!r}")  # noqa: TRY004 - one error type for configs
+        if self.motion_gate and not (self.fusion == "inaf" and self.range_encoder == "flow" and self.base == "icp"
+                                     and self.icp_in_dim == ICP_FEATURES):
+            raise ValueError("motion_gate needs the inaf fusion, the flow range encoder (whose theta_DL starts with its motion), "
+                             f"base 'icp' and the {ICP_FEATURES} ICP-QE features")
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.name in ("branches", "fusion", "activation", "base", "range_encoder"):
+            if f.name in ("branches", "fusion", "activation", "base", "range_encoder", "motion_gate"):
                 continue
             if not isinstance(v, int) or isinstance(v, bool):
                 raise ValueError(f"{f.name} must be an integer, got {v!r}")  # noqa: TRY004 - one error type for configs
@@ -162,8 +171,9 @@ class OdometryNet(nn.Module):
             self.fusion = AttentionFusion(c.icp_dim, c.dl_dim, c.fusion_dim, c.token_dim, c.attention_heads,
                                           c.activation, hidden=c.fusion_hidden, depth=c.fusion_depth)
         elif c.fusion == "inaf":
+            quality = (ICP_QUALITY.stop - ICP_QUALITY.start) + (c.dl_dim - 6) if c.motion_gate else 0
             self.fusion = InafFusion(c.icp_dim, c.dl_dim, c.error_dim, c.fusion_dim, c.gate_hidden, c.activation,
-                                     hidden=c.fusion_hidden, depth=c.fusion_depth)
+                                     hidden=c.fusion_hidden, depth=c.fusion_depth, motion_gate=quality)
         else:
             dim = c.icp_dim if c.branches == ("icp",) else c.dl_dim
             self.fusion = SingleBranch(dim, c.fusion_dim, c.activation)
@@ -180,10 +190,11 @@ class OdometryNet(nn.Module):
             assert dl_features is not None
             base = se3_from_vector(dl_features[..., :6].double())
         if isinstance(self.fusion, InafFusion):
-            fused = self.fusion(theta_icp, theta_dl, errors)
+            quality = self.quality(icp_features, theta_dl) if self.config.motion_gate else None
+            fused = self.fusion(theta_icp, theta_dl, errors, quality)
         else:
             fused = self.fusion(theta_icp, theta_dl)
-        return self.head_output(fused, base, state)
+        return self.head_output(fused, base, state, dl_features)
 
     def branch_features(self, icp_features: Tensor | None, dl_features: Tensor | None) -> tuple[Tensor | None, Tensor | None]:
         """theta_ICP and theta_DL of the configured branches (None for the others): the fusion's input."""
@@ -204,8 +215,22 @@ class OdometryNet(nn.Module):
                 theta_dl = (dl_features - self.dl_mean.to(dl_features.dtype)) / self.dl_std.to(dl_features.dtype)
         return theta_icp, theta_dl
 
-    def head_output(self, fused: FusionOutput, base: Tensor | None, state: LstmState | None) -> NetOutput:
-        """The LSTM head on the fused features, its correction applied to ``base`` (see :meth:`forward`)."""
+    def quality(self, icp_features: Tensor, theta_dl: Tensor) -> Tensor:
+        """What INAF's motion gate reads: ICP's quality features (fitness, inlier RMSE,
+        correspondences, the eigenvalues of its normal matrix) and DL-PE's (the information of its
+        solve per axis, its match weights and entropy, the share matched), both normalised, without
+        either motion."""
+        assert self.icp_encoder is not None
+        return torch.cat([self.icp_encoder.normalized(icp_features)[..., ICP_QUALITY], theta_dl[..., 6:]], dim=-1)
+
+    def head_output(self, fused: FusionOutput, base: Tensor | None, state: LstmState | None,
+                    dl_features: Tensor | None = None) -> NetOutput:
+        """The LSTM head on the fused features, its correction applied to ``base`` (see :meth:`forward`);
+        with a motion gate, to ICP's ``base`` and DL-PE's motion (``dl_features``' first six) mixed by it."""
+        if fused.motion is not None:
+            if base is None or dl_features is None:
+                raise ValueError("the motion gate mixes ICP's base and DL-PE's motion: both are needed")
+            base = mixed_motion(base, dl_features[..., :6], fused.motion)
         correction, new_state = self.head(fused.z, state)
         if base is None:
             if self.config.base == "icp":
@@ -214,6 +239,13 @@ class OdometryNet(nn.Module):
         elif base.shape != correction.shape[:-1] + (4, 4):
             raise ValueError(f"base has shape {tuple(base.shape)}, expected {tuple(correction.shape[:-1]) + (4, 4)}")
         return NetOutput(apply_correction(base, correction), correction, fused.z, fused.weights, new_state)
+
+
+def mixed_motion(icp: Tensor, dl_motion: Tensor, share: Tensor) -> Tensor:
+    """``se3(share xi_ICP + (1 - share) xi_DL)`` ``(..., 4, 4)`` float64: ICP's motion ``(..., 4, 4)``
+    and DL-PE's ``(t, phi)`` ``(..., 6)`` mixed per axis by ICP's ``share`` ``(..., 6)``."""
+    share = share.double()
+    return se3_from_vector(share * vector_from_se3(icp.double()) + (1.0 - share) * dl_motion.double())
 
 
 def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:

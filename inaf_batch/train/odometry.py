@@ -228,7 +228,9 @@ def build_model(recipe: str, drives: Sequence[Drive], params: dict[str, Any] | N
         image = encoder_from.range_image
         kind = encoder_from.config  # the fused encoder's own architecture
         config = dataclasses.replace(config, range_encoder=kind.range_encoder, dl_dim=kind.dl_dim,
-                                     range_width=kind.range_width, range_blocks=kind.range_blocks)
+                                     range_width=kind.range_width, range_blocks=kind.range_blocks,
+                                     # INAF mixes ICP's and DL-PE's motions per axis where the encoder solves for one
+                                     motion_gate=recipe == "inaf" and kind.range_encoder == "flow")
     model = LearnedOdometry.create(config, image)
     if model.net.icp_encoder is not None:
         mean, std = _stats(np.concatenate([d.icp_features[1:] for d in drives]))

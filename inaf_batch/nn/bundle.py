@@ -200,27 +200,28 @@ class _Pair:
     theta_dl: torch.Tensor  # (1, 1, dl_dim)
     errors: torch.Tensor  # (1, 1, error_dim), normalised (e')
     motion: torch.Tensor | None  # (1, 1, 6) INAF's motion gate, when it has one
-    base: torch.Tensor  # (1, 1, 4, 4) float64
-    dl_features: torch.Tensor  # (1, 1, dl_dim) as the dl_pe stage gave them (the motion gate mixes their motion)
+    base: torch.Tensor  # (1, 1, 4, 4) float64: ICP's motion, or with a motion gate ICP's and DL-PE's mixed by it
 
     @classmethod
     def of(cls, model: LearnedOdometry, icp_features: Any, dl_features: Any, base: Any, errors: Any, t: int) -> "_Pair":
         import numpy as np
 
         row = lambda a, dtype: torch.as_tensor(np.array(a[t : t + 1]), dtype=dtype).unsqueeze(0)  # noqa: E731
-        dl = row(dl_features, torch.float32)
+        dl, pair_base = row(dl_features, torch.float32), row(base, torch.float64)
         with torch.no_grad(), _one_thread():
             theta_icp, theta_dl = model.net.branch_features(row(icp_features, torch.float32), dl)
             normalized = model.net.fusion.prepare_errors(theta_icp, theta_dl, row(errors, torch.float32))
             quality = model.net.quality(row(icp_features, torch.float32), theta_dl) if model.config.motion_gate else None
             motion = model.net.fusion.motion_share(normalized, quality)
-        return cls(theta_icp, theta_dl, normalized, motion, row(base, torch.float64), dl)
+            if motion is not None:  # the motion gate is not adapted: the base it mixes is the pair's own
+                pair_base = model.net.motion_base(pair_base, dl, motion)
+        return cls(theta_icp, theta_dl, normalized, motion, pair_base)
 
     def predict(self, model: LearnedOdometry, state: Any) -> NetOutput:
         """``model.net``'s output for this pair with the current gate: the same operations from the gate on."""
         with _one_thread():
             fused = model.net.fusion.fuse(self.theta_icp, self.theta_dl, self.errors, self.motion)
-            return model.net.head_output(fused, self.base, state, self.dl_features)
+            return model.net.head_output(fused, self.base, state)
 
 
 def _adapt_pair(model: LearnedOdometry, adapter: OnlineAdapter, pair: _Pair, state: Any, overlap: float,

@@ -181,7 +181,7 @@ class InafFusion(Fusion):
     normal-matrix eigenvalues, DL-PE's information and match statistics; not the motions, so that
     it judges how well each branch is determined rather than what it reads) gives ``m = sigmoid(g)``,
     ICP's share of the motion per axis ``(t, phi)`` of the sensor frame: the net's base motion is
-    ``m xi_ICP + (1 - m) xi_DL`` (:meth:`OdometryNet.head_output`), which the head then corrects.
+    ``m xi_ICP + (1 - m) xi_DL`` (:meth:`OdometryNet.motion_base`), which the head then corrects.
     Where ICP is degenerate (a tunnel's axis, seen in its normal matrix's eigenvalues and in
     DL-PE's own information) the gate can turn to DL-PE along that axis alone and keep ICP's
     rotation and lateral motion. It starts at ``sigmoid(gate_init)`` (ICP's motion, nearly) and

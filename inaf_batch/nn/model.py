@@ -194,7 +194,9 @@ class OdometryNet(nn.Module):
             fused = self.fusion(theta_icp, theta_dl, errors, quality)
         else:
             fused = self.fusion(theta_icp, theta_dl)
-        return self.head_output(fused, base, state, dl_features)
+        if fused.motion is not None:
+            base = self.motion_base(base, dl_features, fused.motion)
+        return self.head_output(fused, base, state)
 
     def branch_features(self, icp_features: Tensor | None, dl_features: Tensor | None) -> tuple[Tensor | None, Tensor | None]:
         """theta_ICP and theta_DL of the configured branches (None for the others): the fusion's input."""
@@ -223,14 +225,16 @@ class OdometryNet(nn.Module):
         assert self.icp_encoder is not None
         return torch.cat([self.icp_encoder.normalized(icp_features)[..., ICP_QUALITY], theta_dl[..., 6:]], dim=-1)
 
-    def head_output(self, fused: FusionOutput, base: Tensor | None, state: LstmState | None,
-                    dl_features: Tensor | None = None) -> NetOutput:
-        """The LSTM head on the fused features, its correction applied to ``base`` (see :meth:`forward`);
-        with a motion gate, to ICP's ``base`` and DL-PE's motion (``dl_features``' first six) mixed by it."""
-        if fused.motion is not None:
-            if base is None or dl_features is None:
-                raise ValueError("the motion gate mixes ICP's base and DL-PE's motion: both are needed")
-            base = mixed_motion(base, dl_features[..., :6], fused.motion)
+    @staticmethod
+    def motion_base(base: Tensor | None, dl_features: Tensor | None, motion: Tensor) -> Tensor:
+        """What the head corrects under INAF's motion gate: ICP's ``base`` and DL-PE's motion
+        (``dl_features``' first six) mixed by the gate's ``motion`` shares."""
+        if base is None or dl_features is None:
+            raise ValueError("the motion gate mixes ICP's base and DL-PE's motion: both are needed")
+        return mixed_motion(base, dl_features[..., :6], motion)
+
+    def head_output(self, fused: FusionOutput, base: Tensor | None, state: LstmState | None) -> NetOutput:
+        """The LSTM head on the fused features, its correction applied to ``base`` (see :meth:`forward`)."""
         correction, new_state = self.head(fused.z, state)
         if base is None:
             if self.config.base == "icp":

@@ -207,11 +207,11 @@ class _Pair:
         import numpy as np
 
         row = lambda a, dtype: torch.as_tensor(np.array(a[t : t + 1]), dtype=dtype).unsqueeze(0)  # noqa: E731
-        dl, pair_base = row(dl_features, torch.float32), row(base, torch.float64)
+        icp, dl, pair_base = row(icp_features, torch.float32), row(dl_features, torch.float32), row(base, torch.float64)
         with torch.no_grad(), _one_thread():
-            theta_icp, theta_dl = model.net.branch_features(row(icp_features, torch.float32), dl)
+            theta_icp, theta_dl = model.net.branch_features(icp, dl)
             normalized = model.net.fusion.prepare_errors(theta_icp, theta_dl, row(errors, torch.float32))
-            quality = model.net.quality(row(icp_features, torch.float32), theta_dl) if model.config.motion_gate else None
+            quality = model.net.quality(icp, theta_dl) if model.config.motion_gate else None
             motion = model.net.fusion.motion_share(normalized, quality)
             if motion is not None:  # the motion gate is not adapted: the base it mixes is the pair's own
                 pair_base = model.net.motion_base(pair_base, dl, motion)

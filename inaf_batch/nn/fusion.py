@@ -175,8 +175,8 @@ class InafFusion(Fusion):
     for plotting; :meth:`gate` computes it for given errors without touching the statistics.
     :meth:`gate_parameters` are the parameters of ``f`` only, those the online adaptation updates.
 
-    Motion gate (``motion_gate > 0``, the number of quality values it reads): a second gating
-    network ``g`` (``error_dim + motion_gate -> gate_hidden -> 6``) on ``e'`` and the branches'
+    Motion gate (``motion_inputs > 0``, the number of quality values it reads): a second gating
+    network ``g`` (``error_dim + motion_inputs -> gate_hidden -> 6``) on ``e'`` and the branches'
     quality values (:meth:`OdometryNet.quality`: ICP's fitness, RMSE, correspondences and
     normal-matrix eigenvalues, DL-PE's information and match statistics; not the motions, so that
     it judges how well each branch is determined rather than what it reads) gives ``m = sigmoid(g)``,
@@ -195,7 +195,7 @@ class InafFusion(Fusion):
 
     def __init__(self, icp_dim: int, dl_dim: int, error_dim: int = 3, out_dim: int = 128, gate_hidden: int = 32,
                  activation: str = "relu", momentum: float = 0.01, hidden: int = 128, depth: int = 1,
-                 gate_init: float = 3.0, motion_gate: int = 0) -> None:
+                 gate_init: float = 3.0, motion_inputs: int = 0) -> None:
         super().__init__()
         if not 0.0 < momentum <= 1.0:
             raise ValueError(f"momentum must be in (0, 1], got {momentum}")
@@ -211,8 +211,8 @@ class InafFusion(Fusion):
             last.bias.fill_(gate_init)
         self.net = mlp(icp_dim + dl_dim, hidden, out_dim, depth, activation, out_activation=True)
         self.motion_net: nn.Sequential | None = None
-        if motion_gate:
-            self.motion_net = mlp(error_dim + motion_gate, gate_hidden, 6, 1, activation, out_activation=False)
+        if motion_inputs:
+            self.motion_net = mlp(error_dim + motion_inputs, gate_hidden, 6, 1, activation, out_activation=False)
             last = self.motion_net[-1]
             assert isinstance(last, nn.Linear)
             with torch.no_grad():

@@ -173,7 +173,7 @@ class OdometryNet(nn.Module):
         elif c.fusion == "inaf":
             quality = (ICP_QUALITY.stop - ICP_QUALITY.start) + (c.dl_dim - 6) if c.motion_gate else 0
             self.fusion = InafFusion(c.icp_dim, c.dl_dim, c.error_dim, c.fusion_dim, c.gate_hidden, c.activation,
-                                     hidden=c.fusion_hidden, depth=c.fusion_depth, motion_gate=quality)
+                                     hidden=c.fusion_hidden, depth=c.fusion_depth, motion_inputs=quality)
         else:
             dim = c.icp_dim if c.branches == ("icp",) else c.dl_dim
             self.fusion = SingleBranch(dim, c.fusion_dim, c.activation)

@@ -45,7 +45,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from inaf_batch.nn.encoders import CircularConv2d, ResidualBlock, _norm, _Normalized, make_activation
-from inaf_batch.nn.pose import hat, so3_exp, vector_from_se3
+from inaf_batch.nn.pose import so3_exp, vector_from_se3
 
 __all__ = ["CELL", "THETA_DIM", "FlowOutput", "Projection", "RangeFlowEncoder", "cell_points", "gauss_newton", "point_information",
            "refine"]

@@ -4,11 +4,12 @@ manifest of their sizes and checksums.
 The store is shared by every run that points at it, on one host or several (shared storage):
 
 - An entry is written under a temporary name and renamed into place once complete; one that is
-  already there is first renamed aside whole, then removed. A run that found the entry holds its
+  already there is exchanged with it in the same rename (renameat2), then removed. A run that found the entry holds its
   folder and files open (`_Pinned`) from validation on, so it reads the entry it validated to the
   end, whoever replaces or removes it meanwhile; a run arriving during a replacement finds the old
-  entry, the new one or (for the instant between the two renames) none, never a mix. A SIGKILL at
-  any point leaves the old entry, the new one or none in place, plus temporary folders for gc.
+  entry or the new one, never a mix. A SIGKILL at any point leaves the old entry or the new one in
+  place, plus temporary folders for gc. (Where the file system cannot exchange two folders in one
+  rename, the old one is renamed aside first: for that instant a run finds none.)
 - A lock file per key (flock) keeps two runs from computing one key at once; `gc` takes it without
   waiting before it removes anything of that key, and skips the key when a run holds it.
 - A temporary folder has an owner record beside it (`Owner`: host, pid, the pid's start time, its
@@ -21,6 +22,7 @@ The store is shared by every run that points at it, on one host or several (shar
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import errno
 import fcntl
 import functools
@@ -355,11 +357,15 @@ def _remove(path: Path, kind: str) -> None:
 
 
 def _swap_in(tmp: Path, final: Path) -> None:
-    """Moves a complete entry to `final`; an entry there is first renamed aside whole, then removed
-    (readers holding it keep their open files). rmtree(final) before the rename, as this used to
-    do, let a reader see the old entry half gone."""
+    """Moves a complete entry to `final`. An entry already there is exchanged with it in one
+    renameat2 where the kernel and file system offer one, so `final` is never missing; elsewhere it
+    is first renamed aside whole, then the new one renamed in. Either way the old entry is then
+    removed (readers holding it keep their open files)."""
     for _ in range(5):
-        aside = _set_aside(final, "old-")
+        if _exchange(tmp, final):
+            shutil.rmtree(tmp, ignore_errors=True)  # the old entry, under the writer's temporary name
+            return
+        aside = None if _RENAME_EXCHANGE_WORKS else _set_aside(final, "old-")
         try:
             os.rename(tmp, final)
             return
@@ -371,6 +377,31 @@ def _swap_in(tmp: Path, final: Path) -> None:
             if aside is not None:
                 shutil.rmtree(aside, ignore_errors=True)
     raise CacheError(f"{final}: other writers keep replacing this entry")
+
+
+_RENAME_EXCHANGE = 2  # linux/fs.h
+_libc = None
+with contextlib.suppress(OSError):
+    _libc = ctypes.CDLL(None, use_errno=True)
+_renameat2 = getattr(_libc, "renameat2", None)
+_RENAME_EXCHANGE_WORKS = _renameat2 is not None  # until a file system answers that it cannot
+
+
+def _exchange(tmp: Path, final: Path) -> bool:
+    """Swaps the two folders atomically; False where `final` is absent or the swap is unsupported."""
+    global _RENAME_EXCHANGE_WORKS
+    if not _RENAME_EXCHANGE_WORKS:
+        return False
+    at_fdcwd = -100
+    if _renameat2(at_fdcwd, os.fsencode(tmp), at_fdcwd, os.fsencode(final), _RENAME_EXCHANGE) == 0:
+        return True
+    code = ctypes.get_errno()
+    if code == errno.ENOENT and tmp.exists():
+        return False  # nothing to replace: a plain rename puts the entry in
+    if code in (errno.EINVAL, errno.ENOSYS, errno.EOPNOTSUPP):
+        _RENAME_EXCHANGE_WORKS = False  # e.g. an NFS mount: fall back to renaming aside
+        return False
+    raise OSError(code, os.strerror(code), str(final))
 
 
 class CacheStore:

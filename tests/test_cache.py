@@ -11,6 +11,7 @@ import time
 import pyarrow as pa
 import pytest
 
+from inaf_batch import cache
 from inaf_batch.cache import CacheStore
 from inaf_batch.errors import SchemaError
 from inaf_batch.schemas import load_schema
@@ -58,6 +59,20 @@ def test_a_failing_stage_leaves_nothing(tmp_path):
             raise RuntimeError("stage failed half way")
     assert store.lookup("metrics", "k1") is None
     assert list((tmp_path / "metrics").iterdir()) == []
+
+
+@pytest.mark.parametrize("exchange", [True, False], ids=["exchanged", "renamed-aside"])
+def test_replacing_an_entry_leaves_only_the_new_one(tmp_path, monkeypatch, exchange):
+    """Both ways of replacing: one exchanging rename, or (file systems without it) old aside first."""
+    if exchange and not cache._RENAME_EXCHANGE_WORKS:
+        pytest.skip("this file system cannot exchange two folders")
+    monkeypatch.setattr(cache, "_RENAME_EXCHANGE_WORKS", exchange)
+    store = CacheStore(tmp_path)
+    old = _write(store, rows=5)
+    new = _write(store, rows=7)
+    assert new.path == old.path and store.lookup("metrics", "k1").rows == 7
+    assert old.read_table().num_rows == 5  # the run holding the old entry still reads it whole
+    assert sorted(p.name for p in (tmp_path / "metrics").iterdir()) == ["k1"]
 
 
 def test_wrong_schema_is_refused(tmp_path):

@@ -145,7 +145,10 @@ def test_a_reader_sees_whole_entries_while_another_process_replaces_them(tmp_pat
     store.gc()  # the killed writer's folder and any entry set aside go; the entry stays whole
     _assert_no_leftovers(store)
     entry = store.lookup("metrics", "k")
-    assert entry is not None and entry.read_table().column("ate_m").to_pylist() == [float(entry.meta["generation"])] * entry.rows
+    if entry is None:  # killed between renaming the old entry aside and the new one in
+        assert not cache._RENAME_EXCHANGE_WORKS, "the exchanging rename left no entry"
+    else:
+        assert entry.read_table().column("ate_m").to_pylist() == [float(entry.meta["generation"])] * entry.rows
 
 
 def test_a_replacer_killed_at_any_moment_leaves_a_whole_entry_or_none(tmp_path):
@@ -160,6 +163,7 @@ def test_a_replacer_killed_at_any_moment_leaves_a_whole_entry_or_none(tmp_path):
         path = store.entry_path("metrics", "k")
         assert not path.exists() or store.verify(path) is None
         entry = store.lookup("metrics", "k")
+        assert entry is not None or not cache._RENAME_EXCHANGE_WORKS  # only renaming aside leaves none
         if entry is not None:
             assert entry.read_table().equals(_table(entry.meta["generation"]))
         store.gc()

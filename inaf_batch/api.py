@@ -7,6 +7,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -96,14 +97,18 @@ def run(
     force: Iterable[str] = (),
     progress: dag.ProgressFn = dag.no_progress,
     on_stage: Any = None,
+    lanes: int | None = None,
 ) -> RunResult:
-    """Plan, compute what the cache lacks, and write the outputs into `out`."""
+    """Plan, compute what the cache lacks, and write the outputs into `out`. `lanes`: how many
+    stages may be computed side by side (default one per core)."""
     planned, source, store, resolved = plan_run(
         input_path, sequence=sequence, pipeline=pipeline, cache_dir=cache_dir, overrides=overrides, frames=frames, topic=topic, gt_topic=gt_topic
     )
     selection = dag.Selection(only=only, from_stage=from_stage, until=until, force=tuple(force))
-    records, entries = dag.run(planned, source, store, selection, progress=progress, on_stage=on_stage)
+    started = time.perf_counter()
+    records, entries = dag.run(planned, source, store, selection, progress=progress, on_stage=on_stage, lanes=lanes)
     context = {
+        "stages_wall_s": round(time.perf_counter() - started, 3),
         "input": str(input_path),
         "source": source.name,
         **{key: getattr(source, key) for key in ("topic", "gt_topic") if getattr(source, key, None)},

@@ -107,8 +107,9 @@ def main() -> None:
 @click.option("--from", "from_stage", help="Recompute this stage and every stage after it.")
 @click.option("--until", help="Stop after this stage.")
 @click.option("--force", multiple=True, help="Recompute this stage even when cached (repeatable).")
+@click.option("--lanes", type=click.IntRange(min=1), default=None, help="Stages computed side by side, at most (default: one per core). The outputs do not depend on it.")
 @friendly_errors
-def run(input_path: Path, sequence: str | None, topic: str | None, gt_topic: str | None, frames: str | None, pipeline: str, cache_dir: Path | None, overrides: tuple[str, ...], out: Path, only: str | None, from_stage: str | None, until: str | None, force: tuple[str, ...]) -> None:
+def run(input_path: Path, sequence: str | None, topic: str | None, gt_topic: str | None, frames: str | None, pipeline: str, cache_dir: Path | None, overrides: tuple[str, ...], out: Path, only: str | None, from_stage: str | None, until: str | None, force: tuple[str, ...], lanes: int | None) -> None:
     """Run a pipeline on a drive and write its outputs to --out."""
     from inaf_batch import api
 
@@ -128,6 +129,7 @@ def run(input_path: Path, sequence: str | None, topic: str | None, gt_topic: str
         force=force,
         progress=tqdm_progress,
         on_stage=_print_record,
+        lanes=lanes,
     )
     print_summary(result)
 

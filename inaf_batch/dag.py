@@ -8,11 +8,15 @@ and the ones after it, and nothing before.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import dataclasses
+import os
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -24,7 +28,7 @@ from inaf_batch.config import Pipeline, build_section, stable_hash
 from inaf_batch.errors import ConfigError, InputError
 from inaf_batch.schemas import TableSchema, load_schema
 from inaf_batch.sources.base import Source
-from inaf_batch.streaming_handoff import StreamedInput, join_upstream, run_upstream
+from inaf_batch.streaming_handoff import compute_together
 
 ProgressFn = Callable[[Iterable[Any], int, str], Iterator[Any]]
 
@@ -248,6 +252,11 @@ def _wanted(planned: list[PlannedStage], selection: Selection) -> tuple[list[Pla
     return visit, forced
 
 
+def default_lanes() -> int:
+    """How many stages (or streaming groups) run at once: one per core this process may use."""
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
+
+
 def run(
     planned: list[PlannedStage],
     source: Source,
@@ -255,63 +264,173 @@ def run(
     selection: Selection = Selection(),
     progress: ProgressFn = no_progress,
     on_stage: Callable[[StageRecord], None] | None = None,
+    lanes: int | None = None,
 ) -> tuple[list[StageRecord], dict[str, CacheEntry]]:
-    """Compute what is not cached (or is forced), in order; return a record per stage visited."""
+    """Compute what is not cached (or is forced); return a record per stage visited, in pipeline
+    order. Stages whose inputs are ready run at once, `lanes` at a time (see `_Runner`)."""
     visit, forced = _wanted(planned, selection)
     upstream_only: set[str] = set()
     if selection.only is not None:
         index = [p.stage.name for p in planned].index(selection.only)
         upstream_only = {p.stage.name for p in planned[:index]}
-    entries: dict[str, CacheEntry] = {}
-    records: list[StageRecord] = []
+    runner = _Runner(visit, forced, upstream_only, selection, source, store, progress, on_stage)
+    return runner.run(lanes or default_lanes())
 
-    def reuse(item: PlannedStage) -> CacheEntry | None:
-        entry = None if item.stage.name in forced else store.lookup(item.stage.name, item.key)
-        if entry is None and item.stage.name in upstream_only:
-            raise InputError(f"stage '{item.stage.name}'", f"is not cached, so --only {selection.only} cannot run; run without --only first")
+
+class Interrupted(BaseException):
+    """Raised inside a running stage once the run has been interrupted (Ctrl-C)."""
+
+
+@dataclass
+class _Task:
+    """A stage, or a streaming stage with the readers that start with it (see `_Runner._task`)."""
+
+    members: list[PlannedStage]
+    upstream_of: dict[str, str]
+
+
+class _Runner:
+    """Runs the visited stages as their inputs become ready, in pipeline order among the ready
+    ones, `lanes` tasks at a time, each on a thread; the records and callbacks stay on the calling
+    thread. A task is one stage, or a stage that streams (ingest, range_image) together with the
+    pending stages that can read it as it is written, and theirs in turn: ingest, icp_qe,
+    range_image and dl_pe run as one task, so the learned branch is computed beside ICP.
+
+    Stages are pure functions of their inputs, so running them at once changes no byte (the
+    fusion stage, the one that changes torch's thread count, runs after every other torch stage it
+    could meet: it reads dl_pe). After a failure no task starts; the running ones end, and what
+    they compute is committed. On Ctrl-C the running stages stop at their next scan."""
+
+    def __init__(self, visit: list[PlannedStage], forced: set[str], upstream_only: set[str], selection: Selection,
+                 source: Source, store: CacheStore, progress: ProgressFn, on_stage: Callable[[StageRecord], None] | None) -> None:
+        self.visit, self.forced, self.upstream_only, self.selection = visit, forced, upstream_only, selection
+        self.source, self.store, self.progress, self.on_stage = source, store, progress, on_stage
+        self.names = [p.stage.name for p in visit]
+        self.pending = list(visit)
+        self.entries: dict[str, CacheEntry] = {}
+        self.records: dict[str, StageRecord] = {}
+        self.interrupted = threading.Event()
+
+    def run(self, lanes: int) -> tuple[list[StageRecord], dict[str, CacheEntry]]:
+        running: dict[Future, _Task] = {}
+        failure: BaseException | None = None
+        with ThreadPoolExecutor(max_workers=lanes, thread_name_prefix="lane") as pool:
+            try:
+                while self.pending or running:
+                    while failure is None and len(running) < lanes and (task := self._task()) is not None:
+                        running[pool.submit(self._run_task, task)] = task
+                    if not running:
+                        break
+                    finished, _ = wait(list(running), return_when=FIRST_COMPLETED)
+                    for future in sorted(finished, key=lambda f: self.names.index(running[f].members[0].stage.name)):
+                        running.pop(future)
+                        try:
+                            results = future.result()
+                        except BaseException as exc:  # noqa: BLE001 - the first failure is raised once the rest end
+                            failure = failure or exc
+                            continue
+                        for item, entry, cached, seconds in results:
+                            self._done(item, entry, cached, seconds)
+            except BaseException:  # Ctrl-C while waiting: stop the running stages, then raise
+                self.interrupted.set()
+                raise
+        if failure is not None:
+            raise failure
+        return [self.records[n] for n in self.names if n in self.records], self.entries
+
+    def _task(self) -> _Task | None:
+        """The first pending stage whose inputs are all done, with the readers that stream it."""
+        for item in self.pending:
+            if self._ready(item, set()):
+                members, upstream_of = [item], {}
+                for candidate in list(self.pending):
+                    streamed = [m.stage.name for m in members if m.stage.streams and m.stage.name in self._inputs(candidate)]
+                    if candidate is not item and len(streamed) == 1 and self._ready(candidate, {streamed[0]}):
+                        members.append(candidate)
+                        upstream_of[candidate.stage.name] = streamed[0]
+                for member in members:
+                    self.pending.remove(member)
+                return _Task(members, upstream_of)
+        return None
+
+    def _inputs(self, item: PlannedStage) -> tuple[str, ...]:
+        return item.stage.inputs_in(self.names)
+
+    def _ready(self, item: PlannedStage, streamed: set[str]) -> bool:
+        return all(name in self.entries or name in streamed for name in self._inputs(item))
+
+    def _run_task(self, task: _Task) -> list[tuple[PlannedStage, CacheEntry, bool, float]]:
+        """Looks every member up under its key's lock (taken in pipeline order, as every run takes
+        them), computes the missing ones together and returns (stage, entry, cached, seconds)."""
+        started = time.perf_counter()
+        with contextlib.ExitStack() as locks:
+            found: dict[str, CacheEntry] = {}
+            for item in task.members:
+                locks.enter_context(self.store.lock(item.stage.name, item.key))
+                entry = self._reuse(item)
+                if entry is not None:
+                    found[item.stage.name] = entry
+            missing = [m for m in task.members if m.stage.name not in found]
+            computed = self._compute(missing, {r: u for r, u in task.upstream_of.items() if u not in found}, found)
+        results = []
+        for item in task.members:
+            name = item.stage.name
+            if name in found:
+                results.append((item, found[name], True, time.perf_counter() - started))
+            else:
+                entry = computed[name]
+                results.append((item, entry, False, float(entry.manifest["seconds"]) + float(entry.manifest["wait_seconds"])))
+        return results
+
+    def _reuse(self, item: PlannedStage) -> CacheEntry | None:
+        entry = None if item.stage.name in self.forced else self.store.lookup(item.stage.name, item.key)
+        if entry is None and item.stage.name in self.upstream_only:
+            raise InputError(f"stage '{item.stage.name}'", f"is not cached, so --only {self.selection.only} cannot run; run without --only first")
         return entry
 
-    def done(item: PlannedStage, entry: CacheEntry, cached: bool, started: float, seconds: float | None = None) -> None:
-        entries[item.stage.name] = entry
+    def _compute(self, items: list[PlannedStage], upstream_of: dict[str, str], found: dict[str, CacheEntry]) -> dict[str, CacheEntry]:
+        if not items:
+            return {}
+        committed = {**self.entries, **found}
+        by_name = {item.stage.name: item for item in items}
+        upstreams = set(upstream_of.values())
+
+        def one(name: str, streamed: dict[str, Any], attach: Callable[[EntryWriter], None], waited: Callable[[], float]) -> CacheEntry:
+            # a stage streaming to readers shows no bar of its own: theirs say how far it is
+            progress = no_progress if name in upstreams else self.progress
+            return _compute(by_name[name], {**committed, **streamed}, self.source, self.store,
+                            self._interruptible(progress), attach=attach, waited=waited)
+
+        if len(items) == 1:
+            return {items[0].stage.name: one(items[0].stage.name, {}, lambda writer: None, lambda: 0.0)}
+        return compute_together([item.stage.name for item in items], upstream_of, len(self.source.frame_ids), one)
+
+    def _interruptible(self, progress: ProgressFn) -> ProgressFn:
+        def wrapped(items: Iterable[Any], total: int, label: str) -> Iterator[Any]:
+            for value in progress(items, total, label):
+                if self.interrupted.is_set():
+                    raise Interrupted(label)
+                yield value
+
+        return wrapped
+
+    def _done(self, item: PlannedStage, entry: CacheEntry, cached: bool, seconds: float) -> None:
+        self.entries[item.stage.name] = entry
         if not cached:
             release_free_memory()
         record = StageRecord(
             name=item.stage.name,
             key=item.key,
             cached=cached,
-            seconds=round(time.perf_counter() - started if seconds is None else seconds, 6),
+            seconds=round(seconds, 6),
             rows=entry.rows,
             compute_seconds=float(entry.manifest.get("seconds", 0.0)),
             wait_seconds=float(entry.manifest.get("wait_seconds", 0.0)),
             peak_rss_mib=peak_rss_mib(),
         )
-        records.append(record)
-        if on_stage is not None:
-            on_stage(record)
-
-    position = 0
-    while position < len(visit):
-        item = visit[position]
-        partner = visit[position + 1] if position + 1 < len(visit) else None
-        started = time.perf_counter()
-        with store.lock(item.stage.name, item.key):
-            entry = reuse(item)
-            if entry is not None:
-                done(item, entry, True, started)
-                position += 1
-                continue
-            if partner is not None and item.stage.streams and item.stage.name in partner.stage.inputs + partner.stage.optional_inputs:
-                with store.lock(partner.stage.name, partner.key):
-                    if reuse(partner) is None:
-                        upstream, downstream = _compute_streamed(item, partner, entries, source, store, progress)
-                        upstream_wall = float(upstream.manifest["seconds"]) + float(upstream.manifest["wait_seconds"])
-                        done(item, upstream, False, started, seconds=upstream_wall)
-                        done(partner, downstream, False, started)
-                        position += 2
-                        continue
-            done(item, _compute(item, entries, source, store, progress), False, started)
-            position += 1
-    return records, entries
+        self.records[item.stage.name] = record
+        if self.on_stage is not None:
+            self.on_stage(record)
 
 
 def _compute(
@@ -320,16 +439,16 @@ def _compute(
     source: Source,
     store: CacheStore,
     progress: ProgressFn,
-    listener: Callable[[Any], None] | None = None,
+    attach: Callable[[EntryWriter], None] = lambda writer: None,
     waited: Callable[[], float] = lambda: 0.0,
 ) -> CacheEntry:
     """Run one stage into a new entry. The manifest's `seconds` are the stage's own compute time:
     its wall time less `waited()`, the part it spent blocked on a streamed partner (a reader
-    waiting for rows, a writer waiting for its reader to take them), which is `wait_seconds`."""
+    waiting for rows, a writer waiting for its readers to take them), which is `wait_seconds`."""
     stage = item.stage
     started = time.perf_counter()
     with store.writer(stage.name, item.key, stage.table_schema) as writer:
-        writer.listener = listener
+        attach(writer)
         context = StageContext(
             config=item.config,
             inputs={name: entries[name] for name in stage.inputs + stage.optional_inputs if name in entries},
@@ -338,29 +457,5 @@ def _compute(
             progress=progress,
         )
         stage.compute(context)
-        wait = min(waited(), time.perf_counter() - started)
-        return writer.commit(seconds=max(0.0, time.perf_counter() - started - wait), wait_seconds=wait)
-
-
-def _compute_streamed(
-    upstream: PlannedStage,
-    downstream: PlannedStage,
-    entries: dict[str, CacheEntry],
-    source: Source,
-    store: CacheStore,
-    progress: ProgressFn,
-) -> tuple[CacheEntry, CacheEntry]:
-    """The upstream stage on a thread, its reader here on the row groups as they are written."""
-    streamed = StreamedInput(upstream.stage.name, rows=len(source.frame_ids))
-    future, pool = run_upstream(
-        lambda: _compute(upstream, entries, source, store, no_progress, listener=streamed.publish, waited=lambda: streamed.writer_waited_s),
-        streamed,
-    )
-    inputs: dict[str, Any] = {**entries, upstream.stage.name: streamed}
-    try:
-        downstream_entry = _compute(downstream, inputs, source, store, progress, waited=lambda: streamed.reader_waited_s)
-    except BaseException:
-        join_upstream(future, pool, streamed, downstream_failed=True)  # the upstream's own error wins
-        raise
-    upstream_entry = join_upstream(future, pool, streamed, downstream_failed=False)
-    return upstream_entry, downstream_entry
+        wait_s = min(waited(), time.perf_counter() - started)
+        return writer.commit(seconds=max(0.0, time.perf_counter() - started - wait_s), wait_seconds=wait_s)

@@ -84,9 +84,13 @@ def _write_text(path: Path, text: str) -> None:
     _atomic(path, lambda tmp: tmp.write_text(text))
 
 
-def throughput(records: list[StageRecord], frames: int) -> float | None:
-    """Frames per second of computing the whole pipeline once (cached stages count what they took
-    when they were computed), so the figure does not depend on what the cache held."""
+def throughput(records: list[StageRecord], frames: int, wall_seconds: float | None = None) -> float | None:
+    """Frames per second of computing the whole pipeline once. When this run computed every stage,
+    over its wall time (stages run side by side, so their compute times overlap); when the cache
+    held some, over every stage's compute time (cached ones count what they took when computed), so
+    the figure does not depend on what the cache held."""
+    if wall_seconds is not None and wall_seconds > 0 and records and not any(r.cached for r in records):
+        return round(frames / wall_seconds, 3)
     seconds = sum(r.compute_seconds for r in records)
     return round(frames / seconds, 3) if seconds > 0 else None
 
@@ -122,7 +126,7 @@ def export_run(
     metrics_entry = entries.get("metrics")
     if metrics_entry is not None and metrics_entry.meta.get("metrics") is not None:
         metrics = dict(metrics_entry.meta["metrics"])
-        metrics["fps"] = throughput(records, metrics["frames"])
+        metrics["fps"] = throughput(records, metrics["frames"], context.get("stages_wall_s"))
         edges = entries["backend"].meta.get("loop_edges") if "backend" in entries else None
         _export_metrics(out, metrics, scans, entries[trajectory_stage], context.get("title", "run"), edges)
         release_free_memory()

@@ -60,6 +60,7 @@ def outputs(out: Path) -> dict[str, bytes]:
                 for measured in ("seconds", "compute_seconds", "wait_seconds", "peak_rss_mib", "cached"):
                     del stage[measured]
             manifest.get("metrics", {}).pop("fps", None)
+            manifest.pop("stages_wall_s", None)
             data = json.dumps(manifest, indent=2).encode()
         elif name == "metrics.json":
             metrics = json.loads(data)

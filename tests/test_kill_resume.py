@@ -136,3 +136,29 @@ def test_a_damaged_entry_is_recomputed_to_the_same_outputs(baseline, tmp_path):
     assert states == {"ingest": "cached", "icp_qe": "computed", "odometry": "cached", "metrics": "cached"}
     assert outputs(tmp_path / "out") == outputs(out_a)
     assert cli("cache", "verify", "--cache-dir", cache).returncode == 0
+
+
+def test_ctrl_c_stops_the_stages_running_side_by_side(tmp_path):
+    """SIGINT while ingest, icp_qe, range_image and dl_pe are computed at once: every stage thread
+    stops, the run exits 130 with one line, leaves no temporary entry, and a second run ends
+    with the outputs of a run never interrupted."""
+    drive = copy_drive(tmp_path / "drive", FRAMES)
+    args = ["run", "--pipeline", "inaf", "--input", drive, "--sequence", "00", "--cache-dir", tmp_path / "cache"]
+    process = subprocess.Popen(command(*args, "--out", tmp_path / "out"), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                               text=True, env=environment())
+    try:
+        deadline = time.monotonic() + 240
+        while process.poll() is None and not _writing("dl_pe")(process.pid, tmp_path / "cache", tmp_path / "out"):
+            assert time.monotonic() < deadline, "dl_pe never started"
+            time.sleep(0.002)
+        process.send_signal(signal.SIGINT)
+        stderr = process.communicate(timeout=60)[1]
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    assert process.returncode == 130 and stderr.splitlines()[-1].endswith("interrupted; finished stages stay cached"), stderr
+    assert not list(CacheStore(tmp_path / "cache").leftovers())
+    assert cli(*args, "--out", tmp_path / "out").returncode == 0
+    assert cli(*args[:-1], tmp_path / "cache_b", "--out", tmp_path / "out_b").returncode == 0
+    assert outputs(tmp_path / "out") == outputs(tmp_path / "out_b")

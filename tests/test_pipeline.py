@@ -160,3 +160,49 @@ def test_two_runs_on_one_cache_at_once(kitti_copy, tmp_path):
     for a, b in zip(*computed):
         assert a["key"] == b["key"]
         assert a["cached"] != b["cached"], a["name"]  # exactly one run computed each stage
+
+
+INAF_STAGES = ("ingest", "icp_qe", "alignment", "range_image", "dl_pe", "fusion", "odometry", "loops", "backend", "map_scans", "map", "metrics")
+
+
+def _tables(cache, result):
+    return {r.name: (cache / r.name / r.key / "table.parquet").read_bytes() for r in result.records}
+
+
+def test_stages_side_by_side_write_the_bytes_of_one_stage_at_a_time(kitti_copy, tmp_path):
+    """inaf computes ingest, icp_qe, range_image and dl_pe as one task (the last three reading
+    their upstream's row groups as they come), then loops beside map_scans; a run that computes
+    one stage per call, each from the cached ones before it, must write the same bytes."""
+    root = kitti_copy(FRAMES)
+    options = {"sequence": "00", "pipeline": "inaf", "overrides": ["ingest.row_group_scans=1"]}
+    together = inaf_batch.run(root, out=tmp_path / "a", cache_dir=tmp_path / "ca", **options)
+    assert [r.name for r in together.records] == list(INAF_STAGES) and not any(r.cached for r in together.records)
+    streamed = {r.name: r.wait_seconds for r in together.records}
+    assert streamed["icp_qe"] > 0 and streamed["range_image"] > 0 and streamed["dl_pe"] > 0
+    for name in INAF_STAGES:
+        alone = inaf_batch.run(root, out=tmp_path / "b", cache_dir=tmp_path / "cb", until=name, lanes=1, **options)
+        assert [r.cached for r in alone.records] == [True] * (len(alone.records) - 1) + [False]
+    assert _tables(tmp_path / "ca", together) == _tables(tmp_path / "cb", alone)
+    assert (tmp_path / "a" / "trajectory_kitti.txt").read_bytes() == (tmp_path / "b" / "trajectory_kitti.txt").read_bytes()
+
+
+def test_a_failed_reader_lets_the_stages_beside_it_commit(kitti_copy, tmp_path, monkeypatch):
+    """dl_pe fails while it reads range_image as it is written: range_image, ingest and icp_qe,
+    computed in the same task, still commit; no stage after them starts, nothing half written stays."""
+    import dataclasses
+
+    from inaf_batch import dag
+
+    def broken(ctx):
+        next(iter(ctx.inputs["range_image"].iter_batches()))
+        raise InputError("dl_pe", "broken on purpose")
+
+    stages = dag.registry()
+    monkeypatch.setitem(dag._REGISTRY, "dl_pe", dataclasses.replace(stages["dl_pe"], compute=broken))
+    root = kitti_copy(FRAMES)
+    with pytest.raises(InputError, match="broken on purpose"):
+        inaf_batch.run(root, sequence="00", pipeline="inaf", out=tmp_path / "out", cache_dir=tmp_path / "cache", overrides=["ingest.row_group_scans=1"])
+    cache = tmp_path / "cache"
+    committed = {p.parent.parent.name for p in cache.glob("*/*/manifest.json")}
+    assert committed == {"ingest", "icp_qe", "range_image"}
+    assert not [p for p in cache.glob("*/.tmp-*")]

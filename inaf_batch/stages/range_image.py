@@ -48,6 +48,8 @@ def _scan_columns(scans: CacheEntry) -> Iterator[tuple[int, float, list[np.ndarr
 def compute(ctx: StageContext) -> None:
     scans = ctx.inputs["ingest"]
     config: RangeImageConfig = ctx.config
+    # before the first rows: dl_pe, reading them as they are written, checks the images by it
+    ctx.output.meta.update({"shape": [8, config.height, config.width], "range_image": dataclasses.asdict(config)})
     writer = ctx.output.table(row_group_rows=ROW_GROUP)
     size = len(CHANNELS) * config.height * config.width
     frames: list[int] = []
@@ -63,7 +65,6 @@ def compute(ctx: StageContext) -> None:
             frames, stamps, images = [], [], np.empty((ROW_GROUP, size), dtype=np.float16)
     if frames:
         writer.write(_table(frames, stamps, images[: len(frames)]))
-    ctx.output.meta.update({"shape": [8, config.height, config.width], "range_image": dataclasses.asdict(config)})
 
 
 STAGE = register(
@@ -74,6 +75,7 @@ STAGE = register(
         config_type=RangeImageConfig,
         schema="range_images",
         compute=compute,
+        streams=True,
         doc="cylindrical range images (x, y, z, intensity, normal, range) of every scan",
     )
 )

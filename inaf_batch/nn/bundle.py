@@ -235,7 +235,8 @@ def _adapt_pair(model: LearnedOdometry, adapter: OnlineAdapter, pair: _Pair, sta
     def energy() -> torch.Tensor:
         out = pair.predict(model, state)
         seen.append((_detached(out), model.net.fusion.last_gate))
-        return alignment_energy(alignment_errors_torch(out.relative[0, 0], fixed))
+        with _one_thread():  # ~10k correspondences: a second thread made each product 5-10x slower
+            return alignment_energy(alignment_errors_torch(out.relative[0, 0], fixed))
 
     result = adapter.adapt(energy, overlap)
     if result.skipped:

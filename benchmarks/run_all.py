@@ -158,7 +158,9 @@ def stage_table(runs: list[tuple[str, Measured]]) -> list[str]:
     names = [stage["name"] for stage in runs[-1][1].stages]
     lines = ["## Where the time goes", "",
              "Each stage's own compute, in ms a frame (in brackets: the time it waited for a streamed partner, not counted), "
-             "from the runs' `manifest.json`; peak RSS is the process's peak when the stage ended.", "",
+             "from the runs' `manifest.json`; peak RSS is the process's peak when the stage ended. Stages run side by side "
+             "(ingest, icp_qe, range_image and dl_pe at once; loops beside map_scans), sharing the two cores: their compute "
+             "times overlap, and \"all stages\" sums them, more than the stages' wall time.", "",
              "| stage | " + " | ".join(f"{label}, ms a frame" for label, _ in runs) + f" | {runs[-1][0]}, peak RSS MiB |",
              "| --- | " + " | ".join("---:" for _ in runs) + " | ---: |"]
     for name in names:
@@ -197,7 +199,7 @@ def write_results(path: Path, args: argparse.Namespace, accuracy: list[tuple[str
                      f"{_f(m.metrics.get('t_err_pct'))} | {_f(m.metrics.get('r_err_deg_per_100m'))} | {_f(m.metrics.get('ate_rmse_m'))} |")
     lines += ["", "The real KITTI frames are ten: too short for a KITTI segment (t_err needs 100 m), so only ATE is defined, and "
               "too few for a rate: the process's start (imports, planning, plots) outweighs them. \"Stages only\" is the run's "
-              "own clock (frames over the stages' summed compute seconds, as metrics.json reports it).", "",
+              "own clock (frames over the stages' wall time, without the process's start and the export, as metrics.json reports it).", "",
               *stage_table([(f"{drive}, {method}", m) for drive, method, m in accuracy if method == "inaf"]
                            + [(f"{m.frames} frames, inaf", m) for method, m in memory if method == "inaf" and m.frames == max(x.frames for _, x in memory)]),
               "## Memory against sequence length", "",

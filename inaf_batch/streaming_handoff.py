@@ -23,7 +23,9 @@ _END = object()
 class StreamedInput:
     """The upstream table while it is being written; offers what a stage reads of a CacheEntry."""
 
-    def __init__(self, stage: str, rows: int, depth: int = 2) -> None:
+    # One row group waiting per reader: ingest feeds two readers now, and a second one queued for each
+    # raised the run's peak by about 60 MiB on 1,500 simulated frames, for no speed.
+    def __init__(self, stage: str, rows: int, depth: int = 1) -> None:
         self.stage = stage
         self.rows = rows  # the rows the upstream stage will write (for progress bars)
         self._queue: queue.Queue = queue.Queue(maxsize=depth)

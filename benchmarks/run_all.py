@@ -195,11 +195,11 @@ def write_results(path: Path, args: argparse.Namespace, accuracy: list[tuple[str
              "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     kiss_fps = {drive: m.fps for drive, method, m in accuracy if method == "KISS-ICP"}
     for drive, method, m in accuracy:
-        lines.append(f"| {drive} | {method} | {m.frames} | {m.fps:.2f} | {m.fps / kiss_fps[drive]:.2f} | {_f(m.metrics.get('fps'), 2)} | {m.peak_rss_mb:.0f} | "
+        lines.append(f"| {drive} | {method} | {m.frames} | {m.fps:.2f} | {m.fps / kiss_fps[drive]:.2f} | {_f(m.metrics.get('wall_fps'), 2)} | {m.peak_rss_mb:.0f} | "
                      f"{_f(m.metrics.get('t_err_pct'))} | {_f(m.metrics.get('r_err_deg_per_100m'))} | {_f(m.metrics.get('ate_rmse_m'))} |")
     lines += ["", "The real KITTI frames are ten: too short for a KITTI segment (t_err needs 100 m), so only ATE is defined, and "
               "too few for a rate: the process's start (imports, planning, plots) outweighs them. \"Stages only\" is the run's "
-              "own clock (frames over the stages' wall time, without the process's start and the export, as metrics.json reports it).", "",
+              "own clock (frames over the stages' wall time, without the process's start and the export: metrics.json's `wall_fps`).", "",
               *stage_table([(f"{drive}, {method}", m) for drive, method, m in accuracy if method == "inaf"]
                            + [(f"{m.frames} frames, inaf", m) for method, m in memory if method == "inaf" and m.frames == max(x.frames for _, x in memory)]),
               "## Memory against sequence length", "",

@@ -74,7 +74,15 @@ def print_summary(result: Any) -> None:
     click.echo(f"outputs in {result.out}/")
     if metrics is not None:
         segment = "n/a (path < 100 m)" if metrics["t_err_pct"] is None else f"{metrics['t_err_pct']:.3f} % / {metrics['r_err_deg_per_100m']:.4f} deg/100m"
-        click.echo(f"t_err / r_err: {segment}   ATE RMSE: {metrics['ate_rmse_m']:.4f} m   RPE: {metrics['rpe_trans_m']:.4f} m, {metrics['rpe_rot_deg']:.4f} deg   {metrics['frames']} frames, {metrics['path_length_m']:.1f} m, {metrics['fps']} frames/s")
+        click.echo(f"t_err / r_err: {segment}   ATE RMSE: {metrics['ate_rmse_m']:.4f} m   RPE: {metrics['rpe_trans_m']:.4f} m, {metrics['rpe_rot_deg']:.4f} deg   {metrics['frames']} frames, {metrics['path_length_m']:.1f} m, {_speed(metrics)}")
+
+
+def _speed(metrics: dict[str, Any]) -> str:
+    """The stages' speed by the clock; with cached stages, also what computing them all takes."""
+    wall = metrics.get("wall_fps")
+    if wall is None or metrics.get("cached_stages"):
+        return f"{metrics['fps']} frames/s (each stage's compute time summed, cached ones as computed)"
+    return f"{wall} frames/s"
 
 
 def input_options(command: Callable[..., Any]) -> Callable[..., Any]:

@@ -133,6 +133,8 @@ def ordered_stages(pipeline: Pipeline) -> list[Stage]:
     for name in pipeline.stages:
         if name not in stages:
             raise ConfigError(pipeline.path, f"unknown stage '{name}' (known: {', '.join(sorted(stages))})")
+        if name in seen:
+            raise ConfigError(pipeline.path, f"stage '{name}' is listed twice")
         stage = stages[name]
         missing = [i for i in stage.inputs if i not in seen]
         if missing:
@@ -292,7 +294,8 @@ class _Task:
 class _Runner:
     """Runs the visited stages as their inputs become ready, in pipeline order among the ready
     ones, `lanes` tasks at a time, each on a thread; the records and callbacks stay on the calling
-    thread. A task is one stage, or a stage that streams (ingest, range_image) together with the
+    thread. With one lane, a streaming stage starts with its first reader only (a pair, as
+    ingest and icp_qe always streamed), and nothing else runs beside it. A task is one stage, or a stage that streams (ingest, range_image) together with the
     pending stages that can read it as it is written, and theirs in turn: ingest, icp_qe,
     range_image and dl_pe run as one task, so the learned branch is computed beside ICP.
 
@@ -310,8 +313,11 @@ class _Runner:
         self.entries: dict[str, CacheEntry] = {}
         self.records: dict[str, StageRecord] = {}
         self.interrupted = threading.Event()
+        self.lanes = 1
 
     def run(self, lanes: int) -> tuple[list[StageRecord], dict[str, CacheEntry]]:
+        self.lanes = lanes
+        self._check_only()
         running: dict[Future, _Task] = {}
         failure: BaseException | None = None
         with ThreadPoolExecutor(max_workers=lanes, thread_name_prefix="lane") as pool:
@@ -338,12 +344,20 @@ class _Runner:
             raise failure
         return [self.records[n] for n in self.names if n in self.records], self.entries
 
+    def _check_only(self) -> None:
+        """--only X reads every stage before X from the cache: refused before anything is computed."""
+        for item in self.visit:
+            if item.stage.name in self.upstream_only and (item.stage.name in self.forced or not self.store.contains(item.stage.name, item.key)):
+                raise InputError(f"stage '{item.stage.name}'", f"is not cached, so --only {self.selection.only} cannot run; run without --only first")
+
     def _task(self) -> _Task | None:
         """The first pending stage whose inputs are all done, with the readers that stream it."""
         for item in self.pending:
             if self._ready(item, set()):
                 members, upstream_of = [item], {}
                 for candidate in list(self.pending):
+                    if self.lanes == 1 and len(members) == 2:
+                        break  # one lane: a stage streams to one reader at most, as a pair
                     streamed = [m.stage.name for m in members if m.stage.streams and m.stage.name in self._inputs(candidate)]
                     if candidate is not item and len(streamed) == 1 and self._ready(candidate, {streamed[0]}):
                         members.append(candidate)
@@ -361,22 +375,28 @@ class _Runner:
 
     def _run_task(self, task: _Task) -> list[tuple[PlannedStage, CacheEntry, bool, float]]:
         """Looks every member up under its key's lock (taken in pipeline order, as every run takes
-        them), computes the missing ones together and returns (stage, entry, cached, seconds)."""
-        started = time.perf_counter()
-        with contextlib.ExitStack() as locks:
-            found: dict[str, CacheEntry] = {}
+        them; a cached member's is released at once, its files stay open), computes the missing
+        ones together and returns (stage, entry, cached, seconds)."""
+        found: dict[str, CacheEntry] = {}
+        looked_up: dict[str, float] = {}
+        with contextlib.ExitStack() as held:
             for item in task.members:
-                locks.enter_context(self.store.lock(item.stage.name, item.key))
-                entry = self._reuse(item)
+                started = time.perf_counter()
+                with contextlib.ExitStack() as lock:
+                    lock.enter_context(self.store.lock(item.stage.name, item.key))
+                    entry = self._reuse(item)
+                    if entry is None:
+                        held.enter_context(lock.pop_all())  # kept until the member is committed
                 if entry is not None:
                     found[item.stage.name] = entry
+                    looked_up[item.stage.name] = time.perf_counter() - started
             missing = [m for m in task.members if m.stage.name not in found]
             computed = self._compute(missing, {r: u for r, u in task.upstream_of.items() if u not in found}, found)
         results = []
         for item in task.members:
             name = item.stage.name
             if name in found:
-                results.append((item, found[name], True, time.perf_counter() - started))
+                results.append((item, found[name], True, looked_up[name]))
             else:
                 entry = computed[name]
                 results.append((item, entry, False, float(entry.manifest["seconds"]) + float(entry.manifest["wait_seconds"])))
@@ -393,7 +413,7 @@ class _Runner:
             return {}
         committed = {**self.entries, **found}
         by_name = {item.stage.name: item for item in items}
-        upstreams = set(upstream_of.values())
+        upstreams = {u for r, u in upstream_of.items() if r in by_name}
 
         def one(name: str, streamed: dict[str, Any], attach: Callable[[EntryWriter], None], waited: Callable[[], float]) -> CacheEntry:
             # a stage streaming to readers shows no bar of its own: theirs say how far it is
@@ -407,10 +427,17 @@ class _Runner:
 
     def _interruptible(self, progress: ProgressFn) -> ProgressFn:
         def wrapped(items: Iterable[Any], total: int, label: str) -> Iterator[Any]:
-            for value in progress(items, total, label):
-                if self.interrupted.is_set():
-                    raise Interrupted(label)
-                yield value
+            inner = progress(items, total, label)
+            try:
+                for value in inner:
+                    if self.interrupted.is_set():
+                        raise Interrupted(label)
+                    yield value
+            finally:  # now, not when collected: a prefetch thread under them stops with the stage
+                for iterator in (inner, items):
+                    close = getattr(iterator, "close", None)
+                    if close is not None:
+                        close()
 
         return wrapped
 

@@ -84,15 +84,17 @@ def _write_text(path: Path, text: str) -> None:
     _atomic(path, lambda tmp: tmp.write_text(text))
 
 
-def throughput(records: list[StageRecord], frames: int, wall_seconds: float | None = None) -> float | None:
-    """Frames per second of computing the whole pipeline once. When this run computed every stage,
-    over its wall time (stages run side by side, so their compute times overlap); when the cache
-    held some, over every stage's compute time (cached ones count what they took when computed), so
-    the figure does not depend on what the cache held."""
-    if wall_seconds is not None and wall_seconds > 0 and records and not any(r.cached for r in records):
-        return round(frames / wall_seconds, 3)
+def throughput(records: list[StageRecord], frames: int) -> float | None:
+    """Frames per second of computing the whole pipeline once (cached stages count what they took
+    when they were computed), so the figure does not depend on what the cache held. Stages that
+    ran side by side count each its own compute time: the figure is a floor of the real speed."""
     seconds = sum(r.compute_seconds for r in records)
     return round(frames / seconds, 3) if seconds > 0 else None
+
+
+def wall_throughput(frames: int, wall_seconds: float | None) -> float | None:
+    """Frames per second of this run's stages by the clock (cached stages make it faster)."""
+    return round(frames / wall_seconds, 3) if wall_seconds else None
 
 
 def export_run(
@@ -126,12 +128,14 @@ def export_run(
     metrics_entry = entries.get("metrics")
     if metrics_entry is not None and metrics_entry.meta.get("metrics") is not None:
         metrics = dict(metrics_entry.meta["metrics"])
-        metrics["fps"] = throughput(records, metrics["frames"], context.get("stages_wall_s"))
+        metrics["fps"] = throughput(records, metrics["frames"])
+        metrics["wall_fps"] = wall_throughput(metrics["frames"], context.get("stages_wall_s"))
+        metrics["cached_stages"] = sum(r.cached for r in records)
         edges = entries["backend"].meta.get("loop_edges") if "backend" in entries else None
         _export_metrics(out, metrics, scans, entries[trajectory_stage], context.get("title", "run"), edges)
         release_free_memory()
         manifest.setdefault("outputs", []).extend(["metrics.json", "metrics.md", "trajectory.png"])
-        manifest["metrics"] = {k: metrics[k] for k in ("t_err_pct", "r_err_deg_per_100m", "ate_rmse_m", "fps")}
+        manifest["metrics"] = {k: metrics[k] for k in ("t_err_pct", "r_err_deg_per_100m", "ate_rmse_m", "fps", "wall_fps")}
     if "map" in entries:
         manifest.setdefault("outputs", []).extend(_export_map(out, entries["map"]))
         manifest["map_frame"] = "sensor frame of the first scan"

@@ -65,7 +65,7 @@ class StreamedInput:
 
     def _start(self) -> None:
         if not self._started.is_set():
-            self._meta = None if self._writer_meta is None else dict(self._writer_meta)
+            self._meta = dict(self._writer_meta) if self._writer_meta else None  # none set before writing: not known yet
             self._started.set()
 
     def _put(self, item: object) -> None:
@@ -84,10 +84,20 @@ class StreamedInput:
         """The reader is gone: stop blocking the writer, which still commits its entry."""
         self._closed.set()
 
+    def _get(self) -> object:
+        """The next item; the end once the reader has closed the stream (a prefetch thread of a
+        reader that stopped must not wait for rows nobody will take)."""
+        while True:
+            try:
+                return self._queue.get(timeout=0.1)
+            except queue.Empty:
+                if self._closed.is_set():
+                    return _END
+
     def iter_batches(self, columns: list[str] | None = None, batch_size: int = 8) -> Iterator[pa.RecordBatch]:
         while True:
             started = time.perf_counter()
-            item = self._queue.get()
+            item = self._get()
             self.reader_waited_s += time.perf_counter() - started
             if item is _END:
                 return
@@ -131,11 +141,12 @@ def compute_together(
         try:
             entry = compute(name, streamed, attach, waited)
         except BaseException as exc:
-            if own_input is not None:
-                own_input.close()  # its upstream no longer waits for it
             for stream in streams:
                 stream.finish(exc)
             raise
+        finally:
+            if own_input is not None:
+                own_input.close()  # its upstream no longer waits for it, whatever it read
         for stream in streams:
             stream.finish()
         return entry

@@ -59,12 +59,14 @@ def outputs(out: Path) -> dict[str, bytes]:
             for stage in manifest.get("stages", []):
                 for measured in ("seconds", "compute_seconds", "wait_seconds", "peak_rss_mib", "cached"):
                     del stage[measured]
-            manifest.get("metrics", {}).pop("fps", None)
+            for measured in ("fps", "wall_fps"):
+                manifest.get("metrics", {}).pop(measured, None)
             manifest.pop("stages_wall_s", None)
             data = json.dumps(manifest, indent=2).encode()
         elif name == "metrics.json":
             metrics = json.loads(data)
-            metrics.pop("fps", None)
+            for measured in ("fps", "wall_fps", "cached_stages"):
+                metrics.pop(measured, None)
             data = json.dumps(metrics, indent=2).encode()
         elif name == "metrics.md":
             data = b"\n".join(line for line in data.splitlines() if b"frames/s" not in line)

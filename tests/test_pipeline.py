@@ -184,6 +184,10 @@ def test_stages_side_by_side_write_the_bytes_of_one_stage_at_a_time(kitti_copy, 
         assert [r.cached for r in alone.records] == [True] * (len(alone.records) - 1) + [False]
     assert _tables(tmp_path / "ca", together) == _tables(tmp_path / "cb", alone)
     assert (tmp_path / "a" / "trajectory_kitti.txt").read_bytes() == (tmp_path / "b" / "trajectory_kitti.txt").read_bytes()
+    one_lane = inaf_batch.run(root, out=tmp_path / "c", cache_dir=tmp_path / "cc", lanes=1, **options)
+    waits = {r.name: r.wait_seconds for r in one_lane.records}
+    assert waits["icp_qe"] > 0 and waits["dl_pe"] > 0  # pairs: ingest to icp_qe, then range_image to dl_pe
+    assert _tables(tmp_path / "cc", one_lane) == _tables(tmp_path / "ca", together)
 
 
 def test_a_failed_reader_lets_the_stages_beside_it_commit(kitti_copy, tmp_path, monkeypatch):
@@ -206,3 +210,23 @@ def test_a_failed_reader_lets_the_stages_beside_it_commit(kitti_copy, tmp_path, 
     committed = {p.parent.parent.name for p in cache.glob("*/*/manifest.json")}
     assert committed == {"ingest", "icp_qe", "range_image"}
     assert not [p for p in cache.glob("*/.tmp-*")]
+
+
+def test_only_refuses_before_computing_anything_when_an_earlier_stage_is_not_cached(kitti_copy, tmp_path):
+    """inaf --only range_image after a run --until icp_qe: alignment, before range_image, is missing;
+    range_image (whose own input is cached) must not be computed first."""
+    root = kitti_copy(FRAMES)
+    options = {"sequence": "00", "pipeline": "inaf", "out": tmp_path / "out", "cache_dir": tmp_path / "cache"}
+    inaf_batch.run(root, until="icp_qe", **options)
+    with pytest.raises(InputError, match="'alignment': is not cached, so --only range_image cannot run"):
+        inaf_batch.run(root, only="range_image", **options)
+    assert not (tmp_path / "cache" / "range_image").exists() or not list((tmp_path / "cache" / "range_image").glob("*/manifest.json"))
+
+
+def test_a_stage_listed_twice_is_refused(kitti_copy, tmp_path):
+    from inaf_batch.errors import ConfigError
+
+    pipeline = tmp_path / "twice.toml"
+    pipeline.write_text('[pipeline]\nname = "twice"\nstages = ["ingest", "icp_qe", "icp_qe", "odometry", "metrics"]\n')
+    with pytest.raises(ConfigError, match="stage 'icp_qe' is listed twice"):
+        inaf_batch.run(kitti_copy(FRAMES), sequence="00", pipeline=str(pipeline), out=tmp_path / "out", cache_dir=tmp_path / "cache")

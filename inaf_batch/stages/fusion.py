@@ -134,7 +134,8 @@ def compute(ctx: StageContext) -> None:
         errors = alignment_errors(alignment, frames)
     inputs = (None if icp is None else icp[pairs], None if dl is None else dl[pairs], None if base is None else base[pairs])
     if alignment is not None and ctx.config.adapt:
-        feedback = itertools.islice(iter_feedback(alignment), 1, None)  # streamed alongside the pairs
+        # streamed alongside the pairs, a bar over them (and where a Ctrl-C stops the stage)
+        feedback = ctx.progress(itertools.islice(iter_feedback(alignment), 1, None), n - 1, "fusion")
         prediction, adaptation = predict_adapting(model, *inputs, errors[pairs], feedback, _adapt_config(ctx.config))
         ctx.output.meta["adaptation"] = adaptation
     else:

@@ -144,8 +144,10 @@ def test_ctrl_c_stops_the_stages_running_side_by_side(tmp_path):
     with the outputs of a run never interrupted."""
     drive = copy_drive(tmp_path / "drive", FRAMES)
     args = ["run", "--pipeline", "inaf", "--input", drive, "--sequence", "00", "--cache-dir", tmp_path / "cache"]
+    # SIGINT at its default in the run: a shell that started this suite in the background has it
+    # ignored, the child inherits that, and Python then installs no KeyboardInterrupt handler
     process = subprocess.Popen(command(*args, "--out", tmp_path / "out"), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                               text=True, env=environment())
+                               text=True, env=environment(), preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 240
         while process.poll() is None and not _writing("dl_pe")(process.pid, tmp_path / "cache", tmp_path / "out"):

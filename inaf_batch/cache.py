@@ -4,10 +4,10 @@ manifest of their sizes and checksums.
 The store is shared by every run that points at it, on one host or several (shared storage):
 
 - An entry is written under a temporary name and renamed into place once complete; one that is
-  already there is exchanged with it in the same rename (renameat2), then removed. A run that found the entry holds its
-  folder and files open (`_Pinned`) from validation on, so it reads the entry it validated to the
-  end, whoever replaces or removes it meanwhile; a run arriving during a replacement finds the old
-  entry or the new one, never a mix. A SIGKILL at any point leaves the old entry or the new one in
+  already there is exchanged with it in the same rename (renameat2), then removed. A run that
+  found the entry holds its folder and files open (`_Pinned`) from validation on, so it reads the
+  entry it validated to the end, whoever replaces or removes it meanwhile; a run arriving during a
+  replacement finds the old entry or the new one, never a mix. A SIGKILL at any point leaves the old entry or the new one in
   place, plus temporary folders for gc. (Where the file system cannot exchange two folders in one
   rename, the old one is renamed aside first: for that instant a run finds none.)
 - A lock file per key (flock) keeps two runs from computing one key at once; `gc` takes it without
@@ -380,6 +380,7 @@ def _swap_in(tmp: Path, final: Path) -> None:
 
 
 _RENAME_EXCHANGE = 2  # linux/fs.h
+_AT_FDCWD = -100  # paths relative to the working directory
 _libc = None
 with contextlib.suppress(OSError):
     _libc = ctypes.CDLL(None, use_errno=True)
@@ -392,8 +393,7 @@ def _exchange(tmp: Path, final: Path) -> bool:
     global _RENAME_EXCHANGE_WORKS
     if not _RENAME_EXCHANGE_WORKS:
         return False
-    at_fdcwd = -100
-    if _renameat2(at_fdcwd, os.fsencode(tmp), at_fdcwd, os.fsencode(final), _RENAME_EXCHANGE) == 0:
+    if _renameat2(_AT_FDCWD, os.fsencode(tmp), _AT_FDCWD, os.fsencode(final), _RENAME_EXCHANGE) == 0:
         return True
     code = ctypes.get_errno()
     if code == errno.ENOENT and tmp.exists():

@@ -275,8 +275,7 @@ def run(
     if selection.only is not None:
         index = [p.stage.name for p in planned].index(selection.only)
         upstream_only = {p.stage.name for p in planned[:index]}
-    runner = _Runner(visit, forced, upstream_only, selection, source, store, progress, on_stage)
-    return runner.run(lanes or default_lanes())
+    return _Runner(visit, forced, upstream_only, selection, lanes or default_lanes(), source, store, progress, on_stage).run()
 
 
 class Interrupted(BaseException):
@@ -294,29 +293,28 @@ class _Task:
 class _Runner:
     """Runs the visited stages as their inputs become ready, in pipeline order among the ready
     ones, `lanes` tasks at a time, each on a thread; the records and callbacks stay on the calling
-    thread. With one lane, a streaming stage starts with its first reader only (a pair, as
-    ingest and icp_qe always streamed), and nothing else runs beside it. A task is one stage, or a stage that streams (ingest, range_image) together with the
+    thread. A task is one stage, or a stage that streams (ingest, range_image) together with the
     pending stages that can read it as it is written, and theirs in turn: ingest, icp_qe,
-    range_image and dl_pe run as one task, so the learned branch is computed beside ICP.
+    range_image and dl_pe run as one task, so the learned branch is computed beside ICP. With one
+    lane, a streaming stage starts with its first reader only (a pair), and nothing runs beside it.
 
     Stages are pure functions of their inputs, so running them at once changes no byte (the
     fusion stage, the one that changes torch's thread count, runs after every other torch stage it
     could meet: it reads dl_pe). After a failure no task starts; the running ones end, and what
     they compute is committed. On Ctrl-C the running stages stop at their next scan."""
 
-    def __init__(self, visit: list[PlannedStage], forced: set[str], upstream_only: set[str], selection: Selection,
+    def __init__(self, visit: list[PlannedStage], forced: set[str], upstream_only: set[str], selection: Selection, lanes: int,
                  source: Source, store: CacheStore, progress: ProgressFn, on_stage: Callable[[StageRecord], None] | None) -> None:
-        self.visit, self.forced, self.upstream_only, self.selection = visit, forced, upstream_only, selection
+        self.visit, self.forced, self.upstream_only, self.selection, self.lanes = visit, forced, upstream_only, selection, lanes
         self.source, self.store, self.progress, self.on_stage = source, store, progress, on_stage
         self.names = [p.stage.name for p in visit]
         self.pending = list(visit)
         self.entries: dict[str, CacheEntry] = {}
         self.records: dict[str, StageRecord] = {}
         self.interrupted = threading.Event()
-        self.lanes = 1
 
-    def run(self, lanes: int) -> tuple[list[StageRecord], dict[str, CacheEntry]]:
-        self.lanes = lanes
+    def run(self) -> tuple[list[StageRecord], dict[str, CacheEntry]]:
+        lanes = self.lanes
         self._check_only()
         running: dict[Future, _Task] = {}
         failure: BaseException | None = None
@@ -348,7 +346,7 @@ class _Runner:
         """--only X reads every stage before X from the cache: refused before anything is computed."""
         for item in self.visit:
             if item.stage.name in self.upstream_only and (item.stage.name in self.forced or not self.store.contains(item.stage.name, item.key)):
-                raise InputError(f"stage '{item.stage.name}'", f"is not cached, so --only {self.selection.only} cannot run; run without --only first")
+                raise self._not_cached_for_only(item)
 
     def _task(self) -> _Task | None:
         """The first pending stage whose inputs are all done, with the readers that stream it."""
@@ -404,9 +402,12 @@ class _Runner:
 
     def _reuse(self, item: PlannedStage) -> CacheEntry | None:
         entry = None if item.stage.name in self.forced else self.store.lookup(item.stage.name, item.key)
-        if entry is None and item.stage.name in self.upstream_only:
-            raise InputError(f"stage '{item.stage.name}'", f"is not cached, so --only {self.selection.only} cannot run; run without --only first")
+        if entry is None and item.stage.name in self.upstream_only:  # gone (or damaged) since _check_only
+            raise self._not_cached_for_only(item)
         return entry
+
+    def _not_cached_for_only(self, item: PlannedStage) -> InputError:
+        return InputError(f"stage '{item.stage.name}'", f"is not cached, so --only {self.selection.only} cannot run; run without --only first")
 
     def _compute(self, items: list[PlannedStage], upstream_of: dict[str, str], found: dict[str, CacheEntry]) -> dict[str, CacheEntry]:
         if not items:

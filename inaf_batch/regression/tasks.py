@@ -83,7 +83,8 @@ def _run(task: SequenceTask, started: float) -> SequenceOutcome:
     source = api.open_source(task.kitti_root, sequence=task.sequence, frames=task.frames)
     if source.gt_poses is None:
         raise ValueError(f"sequence {task.sequence} has no ground truth (poses/{task.sequence}.txt): nothing to regress on")
-    # one lane: the executor already runs a sequence per core (a 1-CPU task on Ray)
+    # one lane: the executor already runs a sequence per core (a 1-CPU task on Ray), so stages
+    # run one at a time here, save a streamed pair
     result = api.run(task.kitti_root, sequence=task.sequence, pipeline=task.pipeline, out=task.out,
                      cache_dir=task.cache_dir, overrides=task.overrides, frames=task.frames, lanes=1)
     wall = time.perf_counter() - started

@@ -9,16 +9,24 @@ every cached entry away.
 
 Each file is hashed by its tokens without comments or blank lines, so re-indenting a comment or
 fixing its wording keeps the cache; any change to code, a literal or a docstring does not.
+
+Tokenising and parsing the project's files takes a few tenths of a second, as long as a short
+drive's stages; :func:`remembered_in` keeps each file's digest and imports in a file beside the
+cache, under the digest of the file's bytes, so that a run reads them back instead.
 """
 
 from __future__ import annotations
 
 import ast
+import contextlib
 import hashlib
 import io
+import json
+import os
 import tokenize
 from functools import lru_cache
 from pathlib import Path
+from typing import Callable, Iterator
 
 PACKAGE = "inaf_batch"
 PACKAGE_DIR = Path(__file__).resolve().parent
@@ -56,9 +64,56 @@ def imported_modules(module: str) -> frozenset[str]:
     return _imports_of(module, path, stat.st_mtime_ns, stat.st_size)
 
 
+# What earlier runs found, by "imports:MODULE:SHA" or "tokens:SHA" (SHA: the digest of the file's
+# bytes), and whether this process added to it; see :func:`remembered_in`.
+_MEMO: dict[str, object] = {}
+_MEMO_CHANGED = False
+
+
+@lru_cache(maxsize=None)
+def _bytes_digest(path: Path, mtime_ns: int, size: int) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _memoised(key: str, compute: Callable[[], object]) -> object:
+    global _MEMO_CHANGED
+    if key not in _MEMO:
+        _MEMO[key], _MEMO_CHANGED = compute(), True
+    return _MEMO[key]
+
+
+@contextlib.contextmanager
+def remembered_in(memo_file: Path) -> Iterator[None]:
+    """Within the block, digests and imports come from ``memo_file`` where it has them, and
+    what was computed anew is written back (atomically; an unreadable memo is recomputed)."""
+    global _MEMO_CHANGED
+    with contextlib.suppress(OSError, ValueError):
+        saved = json.loads(Path(memo_file).read_text())
+        if isinstance(saved, dict):
+            _MEMO.update({k: v for k, v in saved.items() if k not in _MEMO})
+    try:
+        yield
+    finally:
+        if _MEMO_CHANGED:
+            _MEMO_CHANGED = False
+            tmp = Path(f"{memo_file}.{os.getpid()}.tmp")
+            with contextlib.suppress(OSError):
+                tmp.parent.mkdir(parents=True, exist_ok=True)
+                tmp.write_text(json.dumps(_MEMO, sort_keys=True))
+                os.replace(tmp, memo_file)
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+
+
 @lru_cache(maxsize=None)
 def _imports_of(module: str, path: Path, mtime_ns: int, size: int) -> frozenset[str]:
-    """Parsed once per file version: every stage's plan walks the shared modules again."""
+    """Parsed once per file version (every stage's plan walks the shared modules again), and
+    remembered across runs by the file's bytes."""
+    key = f"imports:{module}:{_bytes_digest(path, mtime_ns, size)}"
+    return frozenset(_memoised(key, lambda: sorted(_parse_imports(module, path))))  # type: ignore[arg-type]
+
+
+def _parse_imports(module: str, path: Path) -> frozenset[str]:
     found: set[str] = set()
     for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
         if isinstance(node, ast.Import):
@@ -93,6 +148,10 @@ def code_closure(roots: tuple[str, ...]) -> tuple[str, ...]:
 
 @lru_cache(maxsize=None)
 def _file_digest(path: Path, mtime_ns: int, size: int) -> str:
+    return str(_memoised(f"tokens:{_bytes_digest(path, mtime_ns, size)}", lambda: _token_digest(path)))
+
+
+def _token_digest(path: Path) -> str:
     digest = hashlib.sha256()
     skipped = {tokenize.COMMENT, tokenize.NL, tokenize.ENCODING}
     with io.open(path, "rb") as handle:

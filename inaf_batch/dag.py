@@ -23,7 +23,7 @@ from typing import Any
 import pyarrow as pa
 
 from inaf_batch.cache import CacheEntry, CacheStore, EntryWriter
-from inaf_batch.code_digest import code_digest
+from inaf_batch.code_digest import code_digest, remembered_in
 from inaf_batch.config import Pipeline, build_section, stable_hash
 from inaf_batch.errors import ConfigError, InputError
 from inaf_batch.schemas import TableSchema, load_schema
@@ -168,6 +168,21 @@ def plan(
     extra_key: dict[str, str] | None = None,
 ) -> list[PlannedStage]:
     """Resolve every stage's config and key, in order, and see which are already cached."""
+    with remembered_in(store.root / CODE_MEMO_FILE):
+        return _plan(pipeline, source, store, overrides, extra_key)
+
+
+# Beside the stage folders: the code digests' parse results, by each file's bytes (see code_digest).
+CODE_MEMO_FILE = "code-digests.json"
+
+
+def _plan(
+    pipeline: Pipeline,
+    source: Source,
+    store: CacheStore,
+    overrides: Iterable[tuple[str, str, Any]],
+    extra_key: dict[str, str] | None,
+) -> list[PlannedStage]:
     stages = ordered_stages(pipeline)
     by_section = split_overrides(overrides, (s.name for s in stages))
     keys: dict[str, str] = {}

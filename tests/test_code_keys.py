@@ -4,6 +4,7 @@ function edited, planned by the real CLI in a process of its own."""
 
 from __future__ import annotations
 
+import json
 import re
 import shutil
 from pathlib import Path
@@ -74,3 +75,41 @@ def test_a_comment_or_the_engine_changes_no_key(package_copy):
     _edit_function(site / "inaf_batch" / "backend" / "pose_graph.py", "_sigmas", "# only a comment")
     _edit_function(site / "inaf_batch" / "cache.py", "file_sha256", "edited = 1")  # the engine moves data
     assert _keys(site, root, cwd) == before
+
+
+def _forget_digests(monkeypatch) -> None:
+    """This process's digests and imports forgotten, as in a new process."""
+    from inaf_batch import code_digest
+
+    monkeypatch.setattr(code_digest, "_MEMO", {})
+    for cached in (code_digest._imports_of, code_digest._file_digest, code_digest._bytes_digest):
+        cached.cache_clear()
+
+
+def test_the_digests_are_remembered_beside_the_cache_and_an_unreadable_memo_is_recomputed(tmp_path, monkeypatch):
+    from inaf_batch import code_digest
+
+    roots = ("inaf_batch.stages.icp_qe",)
+    memo = tmp_path / "cache" / "code-digests.json"
+    _forget_digests(monkeypatch)
+    with code_digest.remembered_in(memo):
+        computed = code_digest.code_digest(roots)
+    saved = json.loads(memo.read_text())
+    assert any(key.startswith("imports:inaf_batch.registration.icp:") for key in saved)
+
+    _forget_digests(monkeypatch)
+
+    def no_parsing(*args):
+        raise AssertionError("parsed again though the memo has it")
+
+    with monkeypatch.context() as patched:
+        patched.setattr(code_digest, "_parse_imports", no_parsing)
+        patched.setattr(code_digest, "_token_digest", no_parsing)
+        with code_digest.remembered_in(memo):
+            assert code_digest.code_digest(roots) == computed
+
+    memo.write_text('{"tokens": ')  # cut short, as by a full disk
+    _forget_digests(monkeypatch)
+    with code_digest.remembered_in(memo):
+        assert code_digest.code_digest(roots) == computed
+    assert json.loads(memo.read_text()) == saved

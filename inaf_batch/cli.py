@@ -291,10 +291,11 @@ def _encoder_path(recipe: str, encoder: Path | None) -> Path | None:
 @click.option("--chained-weight", type=float, default=1.0, show_default=True, help="Weight of the loss on the motions chained along each window (0: the paper's per-pair loss only).")
 @click.option("--restart", is_flag=True, help="Start over instead of resuming what --out holds.")
 @click.option("--device", default="cpu", show_default=True, help="Where to train: cpu, or cuda (cuda:N) on a machine with a GPU.")
+@click.option("--val", "val_sequences", help="Drives of --data to validate on (the best epoch is chosen by them), e.g. 15-19 [default: a fifth of the training windows].")
 @friendly_errors
 def train(data: Path, sequences: str, recipe: str, out: Path, encoder: Path | None, frames: str | None, window: int, seed: int,
           cache_dir: Path | None, epochs: int, patience: int, batch_size: int, lr: float, rotation_weight: float, chained_weight: float,
-          restart: bool, device: str) -> None:
+          restart: bool, device: str, val_sequences: str | None) -> None:
     """Train a learned pipeline's weights on drives with ground truth; resumes when interrupted."""
     import torch
 
@@ -309,7 +310,8 @@ def train(data: Path, sequences: str, recipe: str, out: Path, encoder: Path | No
     trained = train_pipeline(recipe, data, parse_sequences(sequences), out, cache_dir=cache_dir, frames=frames, train_config=config,
                              recipe_config=RecipeConfig(window=window, rotation_weight=rotation_weight, chained_weight=chained_weight),
                              encoder=_encoder_path(recipe, encoder), resume=not restart,
-                             progress=True, stage_progress=tqdm_progress, device=device)
+                             progress=True, stage_progress=tqdm_progress, device=device,
+                             val_sequences=parse_sequences(val_sequences, "--val") if val_sequences else ())
     v, r = trained.validation, trained.result
     click.echo(f"best epoch {r.best_epoch} of {r.epochs_run} (validation loss {r.best_val_loss:.5f}){' - stopped early' if r.stopped_early else ''}")
     click.echo(f"validation, per pair: model {v['model_translation_m'] * 100:.2f} cm / {v['model_rotation_deg']:.4f} deg; "

@@ -5,6 +5,8 @@ unsafe or mismatched checkpoints refused with one line."""
 
 from __future__ import annotations
 
+import json
+
 import pickle
 
 import numpy as np
@@ -171,6 +173,26 @@ def test_train_command_trains_resumes_and_reports(drive_root, cache, tmp_path):
     again = CliRunner().invoke(main, args[:-4] + ["--epochs", "3", "--batch-size", "4"])  # resumes: one more epoch
     assert again.exit_code == 0, again.output
     assert "of 3" in again.output
+
+
+def test_train_command_validates_on_drives_of_their_own(drive_root, cache, tmp_path):
+    from click.testing import CliRunner
+
+    from inaf_batch.cli import main
+    from inaf_batch.nn.bundle import load_learned
+
+    out = tmp_path / "t"
+    args = ["train", "--data", str(drive_root), "--train", "00", "--pipeline", "icp_qe", "--out", str(out),
+            "--cache-dir", str(cache), "--window", "4", "--epochs", "2", "--batch-size", "4"]
+    result = CliRunner().invoke(main, [*args, "--val", "01"])
+    assert result.exit_code == 0, result.output
+    split = json.loads((out / "split.json").read_text())
+    windows = (FRAMES - 1) // 4  # per drive: 00's windows come first, then 01's
+    assert split["given"] and split["train"] == list(range(windows)) and split["val"] == list(range(windows, 2 * windows))
+    assert json.loads((out / "validation.json").read_text())["pairs"] == windows * 4
+    assert load_learned(out / "icp_qe.pt").meta["val_sequences"] == ["01"]
+    both = CliRunner().invoke(main, [*args, "--val", "00"])
+    assert both.exit_code == 2 and "both trained and validated on" in both.output
 
 
 def test_train_command_on_a_missing_sequence_is_one_line(drive_root, tmp_path):

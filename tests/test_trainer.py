@@ -120,6 +120,21 @@ def test_train_writes_files_and_learns(tmp_path: Path) -> None:
     assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temporary files left
 
 
+def test_a_given_split_is_kept_and_validated_on(tmp_path: Path) -> None:
+    train_idx, val_idx = np.arange(48), np.arange(48, 64)
+    model = make_model()
+    result = train(model, Regression(), mse, cfg(max_epochs=2), tmp_path, progress=False, split=(train_idx, val_idx))
+    split = json.loads((tmp_path / "split.json").read_text())
+    assert split["given"] and split["train"] == train_idx.tolist() and split["val"] == val_idx.tolist()
+    data = Regression()
+    with torch.no_grad():
+        model.eval()
+        held_out = float(torch.nn.functional.mse_loss(model(data.x[48:]), data.y[48:]))
+    assert result.history[-1]["val_loss"] == pytest.approx(held_out, rel=1e-5)
+    with pytest.raises(ValueError, match="not a partition"):
+        train(make_model(), Regression(), mse, cfg(max_epochs=1), tmp_path / "bad", progress=False, split=(train_idx, train_idx))
+
+
 def test_deterministic(tmp_path: Path) -> None:
     a, b = make_model(), make_model()
     ra = train(a, Regression(), mse, cfg(), tmp_path / "a", progress=False)

@@ -70,18 +70,18 @@ class Drive:
     errors: np.ndarray | None = None  # (N, 3) alignment errors at the ICP estimate
 
 
-def parse_sequences(text: str) -> list[str]:
-    """'00-08', '09,10' or '00-02,05' -> two-digit sequence names."""
+def parse_sequences(text: str, option: str = "--train") -> list[str]:
+    """'00-08', '09,10' or '00-02,05' -> two-digit sequence names (``option``: what an error names)."""
     out: list[str] = []
     for part in (p.strip() for p in text.split(",") if p.strip()):
         low, _, high = part.partition("-")
         try:
             a, b = int(low), int(high or low)
         except ValueError:
-            raise ConfigError("--train", f"'{text}' is not a list of sequences like 00-08 or 09,10") from None
+            raise ConfigError(option, f"'{text}' is not a list of sequences like 00-08 or 09,10") from None
         out.extend(f"{i:02d}" for i in range(a, b + 1))
     if not out:
-        raise ConfigError("--train", "no sequences given")
+        raise ConfigError(option, "no sequences given")
     return out
 
 
@@ -336,25 +336,42 @@ def prepare(recipe: str, data: Path, sequences: Iterable[str], cache_dir: Path |
     return drives, WindowDataset(drives, window, dl, with_images=recipe == "dl_pe")
 
 
+def held_out_split(dataset: WindowDataset, training_drives: int) -> tuple[np.ndarray, np.ndarray]:
+    """The windows of the first ``training_drives`` drives to train on, those of the rest to
+    validate on: drives of their own, so the best epoch is the one that carries over to new
+    drives (windows of the training drives are too like those beside them to tell)."""
+    drive_of = np.array([d for d, _ in dataset.index], dtype=np.int64)
+    indices = np.arange(len(drive_of))
+    return indices[drive_of < training_drives], indices[drive_of >= training_drives]
+
+
 def train_pipeline(recipe: str, data: Path, sequences: Sequence[str], out: Path, *, cache_dir: Path | None = None,
                    frames: str | None = None, train_config: TrainConfig = TrainConfig(),
                    recipe_config: RecipeConfig = RecipeConfig(), encoder: Path | None = None, params: dict[str, Any] | None = None,
                    resume: bool = True, progress: bool = True, stage_progress: dag.ProgressFn = dag.no_progress,
-                   device: str = "cpu") -> TrainedPipeline:
+                   device: str = "cpu", val_sequences: Sequence[str] = ()) -> TrainedPipeline:
     """Train one recipe into ``out`` (``out/NAME.pt`` is the best checkpoint, in the format the
-    stages load); resumable after an interruption."""
+    stages load); resumable after an interruption. ``val_sequences``: drives to validate on
+    (the best epoch is chosen by them; the model's statistics come from ``sequences`` only)
+    instead of a fifth of the training drives' windows."""
     out.mkdir(parents=True, exist_ok=True)
+    overlap = sorted(set(sequences) & set(val_sequences))
+    if overlap:
+        raise ConfigError("--val", f"sequence(s) {', '.join(overlap)} are both trained and validated on")
     encoder_from = load_learned(encoder) if encoder is not None else None
-    drives, dataset = prepare(recipe, data, sequences, cache_dir, frames, recipe_config.window, encoder_from, stage_progress)
-    if len(dataset) < 2:
+    drives, dataset = prepare(recipe, data, [*sequences, *val_sequences], cache_dir, frames, recipe_config.window, encoder_from, stage_progress)
+    split = held_out_split(dataset, len(sequences)) if val_sequences else None
+    if len(dataset) < 2 or (split is not None and not (len(split[0]) and len(split[1]))):
         raise InputError(data, f"too few frames for training: {len(dataset)} windows of {recipe_config.window} pairs")
-    model = build_model(recipe, drives, params, encoder_from, dataset.dl)
+    trained_drives = drives[: len(sequences)]
+    model = build_model(recipe, trained_drives, params, encoder_from, None if dataset.dl is None else dataset.dl[: len(sequences)])
     flow = recipe == "dl_pe" and model.config.range_encoder == "flow"
     trainable: torch.nn.Module = FlowTrainable(model.encoder) if flow else Trainable(model, train_encoder=recipe == "dl_pe")
     checkpoint = out / f"{recipe}.pt"
     meta = {
         "pipeline": recipe,
         "train_sequences": list(sequences),
+        "val_sequences": list(val_sequences),
         "frames": frames,
         "windows": len(dataset),
         "train": train_config.to_dict(),
@@ -367,11 +384,11 @@ def train_pipeline(recipe: str, data: Path, sequences: Sequence[str], out: Path,
 
     loss = make_flow_loss(recipe_config) if flow else make_loss(recipe_config)
     result = train(trainable, dataset, loss, train_config, out, resume=resume, progress=progress,
-                   describe={"title": f"{recipe}: {', '.join(sequences)}"}, save_best=save_best, device=device)
+                   describe={"title": f"{recipe}: {', '.join(sequences)}"}, save_best=save_best, device=device, split=split)
     shutil.copyfile(result.checkpoint, checkpoint)
     best = load_learned(checkpoint)
     if flow:  # the net normalises theta_DL with the trained encoder's statistics
-        set_dl_stats(best, encoder_features(best, drives))
+        set_dl_stats(best, encoder_features(best, trained_drives))
         best.save(checkpoint, meta)
         best = load_learned(checkpoint)
     validation = validation_errors(best, recipe, dataset, out, recipe_config)

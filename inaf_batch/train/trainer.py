@@ -6,7 +6,8 @@ makes of the dataset's items (typically a dict of tensors).
 
 What lands in ``out_dir``:
 
-- ``split.json``: the 80/20 shuffled split, made once (train and val indices, n, seed).
+- ``split.json``: the 80/20 shuffled split, made once (train and val indices, n, seed), or the
+  split the caller gave (``given``: whole drives held out for validation).
 - ``last.pt``: everything needed to resume (model, optimiser, scheduler, epoch, step, best so far,
   bad-epoch count, history, RNG states); readable with ``torch.load(weights_only=True)``.
 - ``best.pt``: the model at the best validation loss (a plain state dict, or whatever
@@ -157,8 +158,11 @@ def split_indices(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, n
     return train, val
 
 
-def _load_or_make_split(out_dir: Path, n: int, config: TrainConfig, reuse: bool) -> tuple[np.ndarray, np.ndarray]:
+def _load_or_make_split(out_dir: Path, n: int, config: TrainConfig, reuse: bool,
+                        given: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     path = out_dir / SPLIT_FILE
+    if given is not None:
+        return _given_split(path, n, given)
     if reuse and path.exists():
         try:
             data = json.loads(path.read_text())
@@ -188,6 +192,18 @@ def _load_or_make_split(out_dir: Path, n: int, config: TrainConfig, reuse: bool)
         "val": val.tolist(),
     }
     _atomic_write_text(path, json.dumps(payload) + "\n")
+    return train, val
+
+
+def _given_split(path: Path, n: int, given: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """A split the caller chose (whole drives held out for validation), checked and written."""
+    train, val = (np.sort(np.asarray(part, dtype=np.int64)) for part in given)
+    both = np.concatenate([train, val])
+    if len(np.unique(both)) != len(both) or len(both) != n or (n and (both.min() < 0 or both.max() >= n)):
+        raise ValueError(f"the given split is not a partition of the dataset's {n} indices")
+    if len(train) == 0 or len(val) == 0:
+        raise ValueError("the given split has an empty train or validation part")
+    _atomic_write_text(path, json.dumps({"n": n, "given": True, "train": train.tolist(), "val": val.tolist()}) + "\n")
     return train, val
 
 
@@ -354,6 +370,7 @@ def train(
     describe: dict[str, Any] | None = None,
     save_best: Callable[[Path], None] | None = None,
     device: str = "cpu",
+    split: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> TrainResult:
     """Train ``model`` on ``dataset`` with ``loss_fn``; see the module docstring for the files.
 
@@ -364,7 +381,8 @@ def train(
     ``.pt`` file in ``out_dir`` that is then renamed to ``best.pt``); by default the model's state
     dict is saved. The model is left with the weights of the last epoch run, on the CPU.
     ``device``: where the model and the batches go while training ("cuda" on a GPU); files are
-    written from CPU copies, so they load anywhere.
+    written from CPU copies, so they load anywhere. ``split``: the (train, validation) indices to
+    use instead of a shuffled split (a resumed run checks that its checkpoint used the same).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -380,7 +398,7 @@ def train(
             with contextlib.suppress(FileNotFoundError):
                 stale.unlink()
 
-    train_idx, val_idx = _load_or_make_split(out_dir, n, config, reuse=resume)
+    train_idx, val_idx = _load_or_make_split(out_dir, n, config, reuse=resume, given=split)
 
     def loader(indices: np.ndarray, shuffle: bool) -> tuple[DataLoader, torch.Generator]:
         generator = torch.Generator()

@@ -6,7 +6,6 @@ unsafe or mismatched checkpoints refused with one line."""
 from __future__ import annotations
 
 import json
-
 import pickle
 
 import numpy as np

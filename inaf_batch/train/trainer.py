@@ -177,11 +177,9 @@ def _load_or_make_split(out_dir: Path, n: int, config: TrainConfig, reuse: bool,
                 f"the split was made for {saved_n} samples but the dataset now has {n}; "
                 "use a new output folder or train with resume=False",
             )
-        both = np.concatenate([train, val])
-        if len(np.unique(both)) != len(both) or len(both) != n or (n and (both.min() < 0 or both.max() >= n)):
-            raise ConfigError(path, "the split is not a partition of the dataset's indices")
-        if len(train) == 0 or len(val) == 0:
-            raise ConfigError(path, "the split has an empty train or validation part")
+        problem = _split_problem(train, val, n)
+        if problem:
+            raise ConfigError(path, f"the split {problem}")
         return train, val
     train, val = split_indices(n, config.val_fraction, config.seed)
     payload = {
@@ -195,14 +193,22 @@ def _load_or_make_split(out_dir: Path, n: int, config: TrainConfig, reuse: bool,
     return train, val
 
 
+def _split_problem(train: np.ndarray, val: np.ndarray, n: int) -> str | None:
+    """What is wrong with a (train, validation) split of ``range(n)``, or None."""
+    both = np.concatenate([train, val])
+    if len(np.unique(both)) != len(both) or len(both) != n or (n and (both.min() < 0 or both.max() >= n)):
+        return "is not a partition of the dataset's indices"
+    if len(train) == 0 or len(val) == 0:
+        return "has an empty train or validation part"
+    return None
+
+
 def _given_split(path: Path, n: int, given: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """A split the caller chose (whole drives held out for validation), checked and written."""
     train, val = (np.sort(np.asarray(part, dtype=np.int64)) for part in given)
-    both = np.concatenate([train, val])
-    if len(np.unique(both)) != len(both) or len(both) != n or (n and (both.min() < 0 or both.max() >= n)):
-        raise ValueError(f"the given split is not a partition of the dataset's {n} indices")
-    if len(train) == 0 or len(val) == 0:
-        raise ValueError("the given split has an empty train or validation part")
+    problem = _split_problem(train, val, n)
+    if problem:
+        raise ValueError(f"the given split {problem} ({n} samples)")
     _atomic_write_text(path, json.dumps({"n": n, "given": True, "train": train.tolist(), "val": val.tolist()}) + "\n")
     return train, val
 

@@ -262,7 +262,7 @@ def training_options(command: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--train", "sequences", default="00-08", show_default=True, help="Sequences to train on: 00-08, or 00,02,05."),
         click.option("--pipeline", "recipe", required=True, type=click.Choice(["icp_qe", "dl_pe", "direct", "attention", "inaf"]), help="Which learned pipeline's weights to train."),
         click.option("--out", type=click.Path(path_type=Path), required=True, help="Folder for the checkpoint (NAME.pt), split, history and loss curve."),
-        click.option("--encoder", type=click.Path(path_type=Path, exists=True, dir_okay=False), help="A trained dl_pe checkpoint whose image encoder `direct` fuses (frozen) [default: the shipped dl_pe]."),
+        click.option("--encoder", type=click.Path(path_type=Path, exists=True, dir_okay=False), help="A trained dl_pe checkpoint whose image encoder the fusions use, frozen [default: the shipped dl_pe]. With --pipeline dl_pe: train only that checkpoint's LSTM head, its encoder frozen."),
         click.option("--frames", help="Frames A:B of every sequence."),
         click.option("--window", type=int, default=16, show_default=True, help="Consecutive scan pairs per sample."),
         click.option("--seed", type=int, default=0, show_default=True),

@@ -95,6 +95,29 @@ def test_learned_pipelines_run_from_the_checkpoint(trained, drive_root, cache, t
     assert (tmp_path / "direct" / "trajectory_kitti.txt").is_file()
 
 
+def test_dl_pe_head_trains_on_its_frozen_encoder(trained, drive_root, cache, tmp_path):
+    """`train --pipeline dl_pe --encoder PT`: the encoder's tensors stay exactly as they were, the
+    LSTM head (zero before) learns a correction, and the dl_pe pipeline runs with the result."""
+    dl, _ = trained
+    config = TrainConfig(batch_size=4, max_epochs=3, patience=10, learning_rate=1e-3)
+    head = train_pipeline("dl_pe", drive_root, ["00"], tmp_path / "head", cache_dir=cache, train_config=config,
+                          recipe_config=RecipeConfig(window=WINDOW), encoder=dl.checkpoint, val_sequences=["01"], progress=False)
+    before, after = load_learned(dl.checkpoint), load_learned(head.checkpoint)
+    assert after.encoder_digest == before.encoder_digest
+    frozen = before.encoder.state_dict()
+    assert all(torch.equal(value, frozen[name]) for name, value in after.encoder.state_dict().items())
+    assert not torch.equal(after.net.head.out.weight, before.net.head.out.weight)
+    assert head.result.best_val_loss == min(h["val_loss"] for h in head.result.history)
+    assert after.meta["encoder_from"] == before.sha256
+    trajectories = {}
+    for name, weights in (("solve", dl.checkpoint), ("head", head.checkpoint)):
+        result = inaf_batch.run(drive_root, sequence="01", pipeline="dl_pe", out=tmp_path / name, cache_dir=cache,
+                                overrides={"dl_pe.weights": str(dl.checkpoint), "fusion.weights": str(weights)})
+        assert result.metrics is not None and np.isfinite(result.metrics["ate_rmse_m"])
+        trajectories[name] = np.loadtxt(tmp_path / name / "trajectory_kitti.txt")
+    assert not np.allclose(trajectories["solve"], trajectories["head"])  # the trained head corrects the solve's motion
+
+
 def test_an_untrained_head_falls_back_to_icp_exactly(drive_root, cache, tmp_path):
     drive = load_drive(drive_root, "00", cache, with_images=False)
     model = build_model("icp_qe", [drive])  # zero-initialised output layer

@@ -10,7 +10,10 @@ The three recipes:
 - ``icp_qe``: ICP-QE encoder -> LSTM head correcting ICP's motion.
 - ``dl_pe``: the flow range encoder (learned matches and a Gauss-Newton solve,
   :mod:`inaf_batch.train.range_flow`), trained on its own with the matches supervised cell by
-  cell; the LSTM head corrects the motion it solves (``base = "dl"``) and starts at zero.
+  cell; the LSTM head corrects the motion it solves (``base = "dl"``) and starts at zero. Given
+  a trained ``dl_pe`` checkpoint (``encoder_from``), its encoder is kept frozen and only the head
+  is trained, on the solve's theta_DL over time (what the drive did before, which one pair's
+  solve does not see).
 - ``direct``: ICP-QE encoder and theta_DL of a trained DL-PE encoder (frozen: its features are
   computed once), fused by concatenation, LSTM head correcting ICP's motion. Freezing the CNN is
   what makes fusion training minutes instead of hours on two cores.
@@ -46,6 +49,16 @@ from inaf_batch.train.trainer import TrainConfig, TrainResult, train
 
 RECIPES = ("icp_qe", "dl_pe", "direct", "attention", "inaf")
 FUSED = ("direct", "attention", "inaf")  # both branches, the DL-PE encoder frozen
+
+
+def trains_encoder(recipe: str, encoder_from: LearnedOdometry | None) -> bool:
+    """Whether a recipe trains the range encoder: ``dl_pe`` from nothing. Given a trained one, it
+    stays frozen (a fusion's, or ``dl_pe``'s own when only its head is trained)."""
+    return recipe == "dl_pe" and encoder_from is None
+
+
+def frozen_encoder(recipe: str, encoder_from: LearnedOdometry | None) -> bool:
+    return recipe in FUSED or (recipe == "dl_pe" and encoder_from is not None)
 
 
 @dataclass(frozen=True)
@@ -239,13 +252,13 @@ def build_model(recipe: str, drives: Sequence[Drive], params: dict[str, Any] | N
     outputs = motion_vectors(drives, "identity" if config.base == "dl" else config.base)
     scale = outputs.std(axis=0) * (0.1 if config.base == "dl" else 1.0)
     model.net.head.set_output_scale(torch.from_numpy(np.maximum(scale, 1e-6)).float())
-    if recipe == "dl_pe":
+    if trains_encoder(recipe, encoder_from):
         assert model.encoder is not None
         mean, std = image_channel_stats(drives)
         model.encoder.set_input_stats(torch.from_numpy(mean).float(), torch.from_numpy(std).float())
-    if recipe in FUSED:
+    if frozen_encoder(recipe, encoder_from):
         if encoder_from is None or encoder_from.encoder is None:
-            raise ConfigError("--encoder", f"{recipe} fusion needs a trained DL-PE checkpoint for its image encoder")
+            raise ConfigError("--encoder", f"{recipe} needs a trained DL-PE checkpoint for its image encoder")
         assert model.encoder is not None
         model.encoder.load_state_dict(encoder_from.encoder.state_dict())
         model.encoder.requires_grad_(False)
@@ -330,10 +343,10 @@ def prepare(recipe: str, data: Path, sequences: Iterable[str], cache_dir: Path |
     with_images = recipe == "dl_pe" or recipe in FUSED
     drives = [load_drive(data, s, cache_dir, with_images, frames, progress, with_errors=recipe == "inaf") for s in sequences]
     dl = None
-    if recipe in FUSED:
+    if frozen_encoder(recipe, encoder_from):
         assert encoder_from is not None
         dl = encoder_features(encoder_from, drives)
-    return drives, WindowDataset(drives, window, dl, with_images=recipe == "dl_pe")
+    return drives, WindowDataset(drives, window, dl, with_images=trains_encoder(recipe, encoder_from))
 
 
 def held_out_split(dataset: WindowDataset, training_drives: int) -> tuple[np.ndarray, np.ndarray]:
@@ -365,8 +378,8 @@ def train_pipeline(recipe: str, data: Path, sequences: Sequence[str], out: Path,
         raise InputError(data, f"too few frames for training: {len(dataset)} windows of {recipe_config.window} pairs")
     trained_drives = drives[: len(sequences)]
     model = build_model(recipe, trained_drives, params, encoder_from, None if dataset.dl is None else dataset.dl[: len(sequences)])
-    flow = recipe == "dl_pe" and model.config.range_encoder == "flow"
-    trainable: torch.nn.Module = FlowTrainable(model.encoder) if flow else Trainable(model, train_encoder=recipe == "dl_pe")
+    flow = trains_encoder(recipe, encoder_from) and model.config.range_encoder == "flow"
+    trainable: torch.nn.Module = FlowTrainable(model.encoder) if flow else Trainable(model, train_encoder=trains_encoder(recipe, encoder_from))
     checkpoint = out / f"{recipe}.pt"
     meta = {
         "pipeline": recipe,
@@ -391,16 +404,16 @@ def train_pipeline(recipe: str, data: Path, sequences: Sequence[str], out: Path,
         set_dl_stats(best, encoder_features(best, trained_drives))
         best.save(checkpoint, meta)
         best = load_learned(checkpoint)
-    validation = validation_errors(best, recipe, dataset, out, recipe_config)
+    validation = validation_errors(best, dataset, out)
     (out / "validation.json").write_text(json.dumps(validation, indent=2))
     return TrainedPipeline(checkpoint, result, validation)
 
 
-def validation_errors(model: LearnedOdometry, recipe: str, dataset: WindowDataset, out: Path, recipe_config: RecipeConfig) -> dict[str, float]:
+def validation_errors(model: LearnedOdometry, dataset: WindowDataset, out: Path) -> dict[str, float]:
     """Per-pair translation (m) and rotation (deg) errors of the model and of ICP alone on the
     validation windows (the split the training wrote)."""
     split = json.loads((out / "split.json").read_text())
-    module = Trainable(model, train_encoder=recipe == "dl_pe").eval()
+    module = Trainable(model, train_encoder=dataset.with_images).eval()
     errors_model, errors_icp = [], []
     with torch.inference_mode():
         for i in split["val"]:

@@ -227,6 +227,20 @@ def test_train_command_on_a_missing_sequence_is_one_line(drive_root, tmp_path):
     assert "05" in result.output and len(result.output.strip().splitlines()) == 1
 
 
+def test_train_command_refuses_an_encoder_it_cannot_use(drive_root, cache, tmp_path):
+    from click.testing import CliRunner
+
+    from inaf_batch.cli import main
+    from inaf_batch.weights import resolve
+
+    args = ["train", "--data", str(drive_root), "--train", "00", "--out", str(tmp_path / "t"), "--cache-dir", str(cache)]
+    for recipe, encoder, says in (("dl_pe", "icp_qe", "has no DL-PE image encoder"), ("direct", "icp_qe", "has no DL-PE image encoder"),
+                                  ("icp_qe", "dl_pe", "icp_qe has no image branch")):
+        result = CliRunner().invoke(main, [*args, "--pipeline", recipe, "--encoder", str(resolve(encoder))])
+        assert result.exit_code == 2 and says in result.output, result.output
+        assert len(result.output.strip().splitlines()) == 1
+
+
 def test_tune_command_runs_a_small_hyperband_search(drive_root, cache, tmp_path):
     from click.testing import CliRunner
 

@@ -371,7 +371,7 @@ def train_pipeline(recipe: str, data: Path, sequences: Sequence[str], out: Path,
     overlap = sorted(set(sequences) & set(val_sequences))
     if overlap:
         raise ConfigError("--val", f"sequence(s) {', '.join(overlap)} are both trained and validated on")
-    encoder_from = load_learned(encoder) if encoder is not None else None
+    encoder_from = _encoder_source(recipe, encoder)
     drives, dataset = prepare(recipe, data, [*sequences, *val_sequences], cache_dir, frames, recipe_config.window, encoder_from, stage_progress)
     split = held_out_split(dataset, len(sequences)) if val_sequences else None
     if len(dataset) < 2 or (split is not None and not (len(split[0]) and len(split[1]))):
@@ -409,6 +409,19 @@ def train_pipeline(recipe: str, data: Path, sequences: Sequence[str], out: Path,
     return TrainedPipeline(checkpoint, result, validation)
 
 
+def _encoder_source(recipe: str, encoder: Path | None) -> LearnedOdometry | None:
+    """The checkpoint whose DL-PE encoder a recipe keeps frozen, refused in one line where it has
+    none or where the recipe has no image branch."""
+    if encoder is None:
+        return None
+    if recipe == "icp_qe":
+        raise ConfigError("--encoder", "icp_qe has no image branch: leave --encoder out")
+    source = load_learned(encoder)
+    if source.encoder is None:
+        raise ConfigError("--encoder", f"{encoder} has no DL-PE image encoder (dl_pe, direct, attention and inaf checkpoints have one)")
+    return source
+
+
 def validation_errors(model: LearnedOdometry, dataset: WindowDataset, out: Path) -> dict[str, float]:
     """Per-pair translation (m) and rotation (deg) errors of the model and of ICP alone on the
     validation windows (the split the training wrote)."""
@@ -439,12 +452,12 @@ def tune_pipeline(recipe: str, data: Path, sequences: str, out: Path, *, cache_d
     """Hyperband over batch size, learning rate, depth and activation for one recipe."""
     from inaf_batch.train.tune import SearchSpace, tune
 
-    encoder_from = load_learned(encoder) if encoder is not None else None
+    encoder_from = _encoder_source(recipe, encoder)
     drives, dataset = prepare(recipe, data, parse_sequences(sequences), cache_dir, frames, recipe_config.window, encoder_from, stage_progress)
 
     def build(params: dict[str, Any]) -> tuple[torch.nn.Module, Callable]:
         model = build_model(recipe, drives, params, encoder_from, dataset.dl)
-        return Trainable(model, train_encoder=recipe == "dl_pe"), make_loss(recipe_config)
+        return Trainable(model, train_encoder=trains_encoder(recipe, encoder_from)), make_loss(recipe_config)
 
     out.mkdir(parents=True, exist_ok=True)
     return tune(build, dataset, SearchSpace(), TrainConfig(seed=seed), out, trials=trials, max_epochs=epochs, seed=seed)

@@ -230,12 +230,15 @@ def cache_gc(cache_dir: Path | None, older_than: float | None, dry_run: bool, ch
 @click.option("--sequence", help="KITTI sequence number to write (default: NN of kitti:NN, else 00).")
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="KITTI root to add the sequence to; for mcap and bag1 the file itself when it ends in .mcap / .bag, else the folder the drive's file (or ROS 2 bag folder) goes into.")
 @click.option("--overwrite", is_flag=True, help="Replace that sequence, file or bag folder if it exists.")
+@click.option("--labels", is_flag=True, help="KITTI only: also write each point's class as SemanticKITTI does (labels/*.label; moving vehicles 252).")
 @friendly_errors
-def simulate(trajectory: str, frames: str | None, fmt: str, scene: str | None, seed: int, sequence: str | None, out: Path, overwrite: bool) -> None:
+def simulate(trajectory: str, frames: str | None, fmt: str, scene: str | None, seed: int, sequence: str | None, out: Path, overwrite: bool,
+             labels: bool) -> None:
     """Simulate a Velodyne HDL-64E drive through a procedural scene and write it."""
     from inaf_batch.simulate import simulate as run_simulation
 
-    result = run_simulation(trajectory, out, frames=frames, fmt=fmt, seed=seed, scene=scene, sequence=sequence, overwrite=overwrite, progress=tqdm_progress)
+    result = run_simulation(trajectory, out, frames=frames, fmt=fmt, seed=seed, scene=scene, sequence=sequence, overwrite=overwrite,
+                            progress=tqdm_progress, labels=labels)
     click.echo(f"{result.frames} scans in {result.seconds:.1f} s -> {result.path}")
     hint = f"--input {result.input_path}" + (f" --sequence {result.sequence}" if result.sequence else "")
     click.echo(f"next: inaf-batch run {hint}")

@@ -13,7 +13,7 @@ from typing import Any
 from inaf_batch.errors import InputError
 from inaf_batch.sim import writers
 from inaf_batch.sim.drive import DriveConfig, SimulatedDrive
-from inaf_batch.sim.scene import SCENE_KINDS, SceneConfig
+from inaf_batch.sim.scene import SCENE_KINDS, SEMANTIC_KITTI, SceneConfig
 from inaf_batch.sim.sensor import Hdl64Config
 from inaf_batch.sim.trajectory import KITTI_TR, PRESETS
 from inaf_batch.sources.base import FrameSelection
@@ -58,16 +58,20 @@ def simulate(
     overwrite: bool = False,
     progress: Callable[[Iterable[Any], int, str], Iterator[Any]] | None = None,
     sensor: Hdl64Config | None = None,
+    labels: bool = False,
 ) -> SimulationResult:
     """Simulate `trajectory` (kitti:NN or a preset) and write it to `out` in `fmt`.
 
     KITTI: `out` is a KITTI root; the sequence is NN for kitti:NN (or `sequence`), so several
     calls into one root add sequences. MCAP / bag1 / bag2: the file (or bag folder) goes into `out`
     and is named after the trajectory. ``sensor`` replaces the HDL-64E's defaults (fewer columns
-    make a faster drive)."""
+    make a faster drive). ``labels``: KITTI only, each point's class as SemanticKITTI labels it
+    (``labels/*.label``; moving vehicles 252, parked cars 10)."""
     check_trajectory(trajectory)
     if fmt not in FORMATS:
         raise InputError("--format", f"'{fmt}' is not one of {', '.join(FORMATS)}")
+    if labels and fmt != "kitti":
+        raise InputError("--labels", f"only the kitti format has a place for labels, not {fmt}")
     try:
         selection = FrameSelection.parse(frames)
     except ValueError as exc:
@@ -93,7 +97,8 @@ def simulate(
     name = drive_name(trajectory)
     if fmt == "kitti":
         seq = sequence or (trajectory.split(":", 1)[1] if trajectory.startswith("kitti:") else "00")
-        _write(writers.write_kitti, scans, out, seq, KITTI_TR, overwrite=overwrite)
+        semantic = (lambda scan: SEMANTIC_KITTI[scan.label]) if labels else None
+        _write(writers.write_kitti, scans, out, seq, KITTI_TR, overwrite=overwrite, labels=semantic)
         return SimulationResult(out, out, seq, len(drive), time.perf_counter() - started)
     scans = (dataclasses.replace(scan, stamp=scan.stamp + ROS_EPOCH_S) for scan in scans)
     path = log_path(out, fmt, name)
@@ -115,9 +120,9 @@ def log_path(out: Path, fmt: str, name: str) -> Path:
     return out / (name + (suffix or ""))
 
 
-def _write(writer: Callable[..., Any], scans: Iterable[Any], path: Path, *args: Any, overwrite: bool) -> None:
+def _write(writer: Callable[..., Any], scans: Iterable[Any], path: Path, *args: Any, overwrite: bool, **options: Any) -> None:
     try:
-        writer(scans, path, *args, overwrite=overwrite)
+        writer(scans, path, *args, overwrite=overwrite, **options)
     except FileExistsError as exc:
         raise InputError(exc.filename or path, "exists already (--overwrite replaces it)") from None
 

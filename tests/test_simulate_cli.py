@@ -97,3 +97,26 @@ def test_out_naming_the_file_writes_that_file(tmp_path, fmt, out):
     assert done.returncode == 0, done.stderr
     assert (tmp_path / out).is_file(), sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*"))
     assert f"--input {tmp_path / out}" in done.stdout
+
+
+def test_labels_are_written_as_semantic_kitti_per_point(tmp_path):
+    from inaf_batch.sim.drive import DriveConfig, SimulatedDrive
+    from inaf_batch.sim.scene import SEMANTIC_KITTI, SceneConfig
+
+    root = tmp_path / "kitti"
+    done = cli("simulate", "--trajectory", "kitti:07", "--frames", FRAMES, "--seed", "1", "--labels", "--out", root)
+    assert done.returncode == 0, done.stderr
+    bins = sorted((root / "sequences/07/velodyne").glob("*.bin"))
+    label_files = sorted((root / "sequences/07/labels").glob("*.label"))
+    assert [p.stem for p in label_files] == [p.stem for p in bins]
+    drive = SimulatedDrive(DriveConfig(trajectory="kitti:07", frames=(20, 23), seed=1, scene=SceneConfig(kind="urban", seed=1)))
+    for path, bin_path, scan in zip(label_files, bins, drive.scans()):
+        labels = np.fromfile(path, dtype="<u4")
+        assert labels.size == np.fromfile(bin_path, dtype="<f4").size // 4  # one label per point, in the points' order
+        assert np.array_equal(labels, SEMANTIC_KITTI[scan.label])
+        classes, counts = np.unique(labels & 0xFFFF, return_counts=True)
+        assert classes[counts.argmax()] == 40  # road
+    plain = cli("simulate", "--trajectory", "kitti:04", "--frames", FRAMES, "--seed", "1", "--out", root)
+    assert plain.returncode == 0 and not (root / "sequences/04/labels").exists()
+    refused = cli("simulate", "--trajectory", "loop", "--frames", "0:2", "--format", "mcap", "--labels", "--out", tmp_path / "m")
+    assert refused.returncode == 2 and "--labels" in refused.stderr and len(refused.stderr.strip().splitlines()) == 1

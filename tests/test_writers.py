@@ -132,6 +132,15 @@ def test_an_existing_sequence_is_kept_unless_overwrite(tmp_path, scans):
     assert not (root / "poses/00.txt").exists()  # the old ground truth would be wrong now
 
 
+def test_labels_are_refused_when_they_do_not_match_the_points(tmp_path, scans):
+    root = tmp_path / "kitti"
+    write_kitti(scans, root, "00", np.eye(4), labels=lambda scan: np.arange(len(scan.points), dtype=np.uint32))
+    assert np.array_equal(np.fromfile(root / "sequences/00/labels/000001.label", dtype="<u4"), np.arange(len(scans[1].points)))
+    with pytest.raises(ValueError, match="labels for"):
+        write_kitti(scans, root, "01", np.eye(4), labels=lambda scan: np.zeros(3, dtype=np.uint32))
+    assert not (root / "sequences/01").exists()  # nothing half-written under the final name
+
+
 def test_kitti_times_keep_absolute_stamps(tmp_path, scans):
     stamps = [1_700_000_000.123456, 1_700_000_000.223456]
     drive = [DriveScan(0, t, scans[0].points[:10], None, None, None) for t in stamps]

@@ -95,6 +95,12 @@ class Label(IntEnum):
 
 LABELS = tuple(label.name.lower().replace("_", "-") for label in Label)
 
+# SemanticKITTI's class ids (its semantic-kitti.yaml) for each Label, indexed by the Label's value:
+# kerbs count as sidewalk, tunnel walls, plain walls and barriers as other-structure (52), and a
+# moving vehicle is moving-car (252), a parked one car (10).
+SEMANTIC_KITTI = np.array([0, 40, 60, 48, 48, 72, 50, 52, 51, 80, 71, 70, 10, 252, 52, 52, 81], dtype=np.uint32)
+assert len(SEMANTIC_KITTI) == len(Label)
+
 # Materials (RayHits.material): how a surface treats the beam beyond its albedo.
 OPAQUE = 0
 GLASS = 1  # car windows, facade windows: the sensor often gets no return or one from behind

@@ -1,7 +1,8 @@
 """Write a drive (simulated or any other) in the formats users feed the product.
 
 - ``write_kitti``: a KITTI odometry folder (``sequences/NN/{velodyne/*.bin, calib.txt,
-  times.txt}`` and ``poses/NN.txt``, ground truth in the left-camera frame through ``Tr``);
+  times.txt}`` and ``poses/NN.txt``, ground truth in the left-camera frame through ``Tr``), and
+  where asked per-point labels as SemanticKITTI writes them (``labels/*.label``);
 - ``write_mcap``: a bare ROS 2 MCAP file (CDR), through ``mcap_ros2``;
 - ``write_bag1``: a ROS 1 ``.bag``, through ``rosbags.rosbag1``;
 - ``write_bag2``: a ROS 2 bag folder (sqlite3 or mcap storage), through ``rosbags.rosbag2``.
@@ -24,7 +25,7 @@ import os
 import re
 import shutil
 import tempfile
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -207,6 +208,13 @@ def _kitti_line(T: np.ndarray) -> str:
     return " ".join(f"{v:.12e}" for v in T[:3, :4].reshape(-1))
 
 
+def _write_labels(values: np.ndarray, points: int, path: Path) -> None:
+    values = np.asarray(values)
+    if values.shape != (points,):
+        raise ValueError(f"{path.name}: {values.shape[0] if values.ndim else 0} labels for {points} points")
+    np.ascontiguousarray(values, dtype="<u4").tofile(path)
+
+
 def write_kitti(
     scans: Iterable[ScanLike],
     root: Path | str,
@@ -214,10 +222,13 @@ def write_kitti(
     tr_velo_to_cam: Any,
     *,
     overwrite: bool = False,
+    labels: Callable[[Any], np.ndarray] | None = None,
 ) -> WriteSummary:
     """Write ``root/sequences/NN/`` (``velodyne/000000.bin``..., frames renumbered from 0 in
     order; ``calib.txt`` with KITTI 00's P0-P3 and ``Tr``; ``times.txt``) and, when the scans have
     poses, ``root/poses/NN.txt`` with the camera-frame ground truth ``Tr @ L_i @ inv(Tr)``.
+    ``labels``: a scan's SemanticKITTI class per point (``uint32``; the instance, in the upper 16
+    bits, is 0), written as ``labels/000000.label``... beside ``velodyne/``.
 
     Other sequences in ``root`` are left alone; an existing sequence NN is an error unless
     ``overwrite`` (then it is replaced whole, and a stale ``poses/NN.txt`` is removed)."""
@@ -236,6 +247,8 @@ def write_kitti(
     with _staging(root, f"kitti-{name}") as tmp:
         seq = tmp / "sequence"
         (seq / "velodyne").mkdir(parents=True)
+        if labels is not None:
+            (seq / "labels").mkdir()
         calib = [f"{key}: {values}" for key, values in KITTI_00_P.items()] + [f"Tr: {_kitti_line(tr)}"]
         (seq / "calib.txt").write_text("\n".join(calib) + "\n")
         poses_tmp = tmp / "poses.txt"
@@ -248,6 +261,8 @@ def write_kitti(
                 pose = _pose(scan, index)
                 coverage.check(pose, index)
                 np.ascontiguousarray(pts, dtype="<f4").tofile(seq / "velodyne" / f"{index:06d}.bin")
+                if labels is not None:
+                    _write_labels(labels(scan), len(pts), seq / "labels" / f"{index:06d}.label")
                 times.write(_kitti_time(stamp) + "\n")
                 if pose is not None:
                     poses.write(_kitti_line(tr @ pose @ tr_inv) + "\n")

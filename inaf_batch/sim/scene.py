@@ -95,11 +95,14 @@ class Label(IntEnum):
 
 LABELS = tuple(label.name.lower().replace("_", "-") for label in Label)
 
-# SemanticKITTI's class ids (its semantic-kitti.yaml) for each Label, indexed by the Label's value:
-# kerbs count as sidewalk, tunnel walls, plain walls and barriers as other-structure (52), and a
-# moving vehicle is moving-car (252), a parked one car (10).
-SEMANTIC_KITTI = np.array([0, 40, 60, 48, 48, 72, 50, 52, 51, 80, 71, 70, 10, 252, 52, 52, 81], dtype=np.uint32)
-assert len(SEMANTIC_KITTI) == len(Label)
+# SemanticKITTI's class ids (its semantic-kitti.yaml) for each Label: kerbs count as sidewalk;
+# tunnel walls, plain walls and barriers as other-structure; a moving vehicle is moving-car.
+_SEMANTIC_KITTI_IDS = {
+    Label.NONE: 0, Label.ROAD: 40, Label.LANE_MARKING: 60, Label.SIDEWALK: 48, Label.KERB: 48, Label.TERRAIN: 72,
+    Label.BUILDING: 50, Label.WALL: 52, Label.FENCE: 51, Label.POLE: 80, Label.TRUNK: 71, Label.VEGETATION: 70,
+    Label.PARKED_CAR: 10, Label.VEHICLE: 252, Label.TUNNEL: 52, Label.BARRIER: 52, Label.SIGN: 81,
+}
+SEMANTIC_KITTI = np.array([_SEMANTIC_KITTI_IDS[label] for label in Label], dtype=np.uint32)  # indexed by a Label's value
 
 # Materials (RayHits.material): how a surface treats the beam beyond its albedo.
 OPAQUE = 0

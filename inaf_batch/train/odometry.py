@@ -58,7 +58,8 @@ def trains_encoder(recipe: str, encoder_from: LearnedOdometry | None) -> bool:
 
 
 def frozen_encoder(recipe: str, encoder_from: LearnedOdometry | None) -> bool:
-    return recipe in FUSED or (recipe == "dl_pe" and encoder_from is not None)
+    """Whether a recipe feeds theta_DL of a trained encoder it does not change."""
+    return recipe in FUSED or (recipe == "dl_pe" and not trains_encoder(recipe, encoder_from))
 
 
 @dataclass(frozen=True)
@@ -378,8 +379,9 @@ def train_pipeline(recipe: str, data: Path, sequences: Sequence[str], out: Path,
         raise InputError(data, f"too few frames for training: {len(dataset)} windows of {recipe_config.window} pairs")
     trained_drives = drives[: len(sequences)]
     model = build_model(recipe, trained_drives, params, encoder_from, None if dataset.dl is None else dataset.dl[: len(sequences)])
-    flow = trains_encoder(recipe, encoder_from) and model.config.range_encoder == "flow"
-    trainable: torch.nn.Module = FlowTrainable(model.encoder) if flow else Trainable(model, train_encoder=trains_encoder(recipe, encoder_from))
+    train_encoder = trains_encoder(recipe, encoder_from)
+    flow = train_encoder and model.config.range_encoder == "flow"
+    trainable: torch.nn.Module = FlowTrainable(model.encoder) if flow else Trainable(model, train_encoder=train_encoder)
     checkpoint = out / f"{recipe}.pt"
     meta = {
         "pipeline": recipe,

@@ -66,6 +66,23 @@ def test_training_lowers_the_validation_loss(trained):
     assert dl.result.best_epoch > 1 and dl.result.best_val_loss < dl.result.history[0]["val_loss"]
 
 
+def test_the_same_seed_trains_the_same_tensors(drive_root, cache, tmp_path):
+    """The net's initial weights come from --seed too (torch seeds itself at random per process)."""
+    from inaf_batch.nn.bundle import tensor_digest
+
+    def net_digest(seed: int, name: str) -> str:
+        config = TrainConfig(batch_size=4, max_epochs=1, patience=10, seed=seed)
+        run = train_pipeline("icp_qe", drive_root, ["00", "01"], tmp_path / name, cache_dir=cache, train_config=config,
+                             recipe_config=RecipeConfig(window=WINDOW), progress=False)
+        return tensor_digest(load_learned(run.checkpoint).net)
+
+    torch.manual_seed(123)  # whatever ran before in this process
+    first = net_digest(0, "a")
+    torch.rand(7)
+    assert net_digest(0, "b") == first
+    assert net_digest(1, "c") != first
+
+
 def test_targets_are_lidar_frame_motions(drive_root, cache):
     drive = load_drive(drive_root, "00", cache, with_images=True)
     assert drive.images is not None and drive.images.shape == (FRAMES, 8, 64, 360)

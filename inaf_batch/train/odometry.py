@@ -378,6 +378,7 @@ def train_pipeline(recipe: str, data: Path, sequences: Sequence[str], out: Path,
     if len(dataset) < 2 or (split is not None and not (len(split[0]) and len(split[1]))):
         raise InputError(data, f"too few frames for training: {len(dataset)} windows of {recipe_config.window} pairs")
     trained_drives = drives[: len(sequences)]
+    torch.manual_seed(train_config.seed)  # the net's initial weights too: torch's own seed differs from run to run
     model = build_model(recipe, trained_drives, params, encoder_from, None if dataset.dl is None else dataset.dl[: len(sequences)])
     train_encoder = trains_encoder(recipe, encoder_from)
     flow = train_encoder and model.config.range_encoder == "flow"

@@ -292,13 +292,14 @@ def _encoder_path(recipe: str, encoder: Path | None) -> Path | None:
 @click.option("--lr", type=float, default=1e-3, show_default=True, help="Adam's learning rate (x0.9 every 10,000 steps).")
 @click.option("--rotation-weight", type=float, default=20.0, show_default=True, help="Lambda of the loss: metres per radian of rotation error.")
 @click.option("--chained-weight", type=float, default=1.0, show_default=True, help="Weight of the loss on the motions chained along each window (0: the paper's per-pair loss only).")
+@click.option("--base-weight", type=float, default=0.0, show_default=True, help="inaf only: weight of the same loss on the motion gate's mix of ICP's and DL-PE's motions, before the head corrects it, so that the gate itself takes each axis from the branch that reads it.")
 @click.option("--restart", is_flag=True, help="Start over instead of resuming what --out holds.")
 @click.option("--device", default="cpu", show_default=True, help="Where to train: cpu, or cuda (cuda:N) on a machine with a GPU.")
 @click.option("--val", "val_sequences", help="Drives of --data to validate on (the best epoch is chosen by them), e.g. 15-19 [default: a fifth of the training windows].")
 @friendly_errors
 def train(data: Path, sequences: str, recipe: str, out: Path, encoder: Path | None, frames: str | None, window: int, seed: int,
           cache_dir: Path | None, epochs: int, patience: int, batch_size: int, lr: float, rotation_weight: float, chained_weight: float,
-          restart: bool, device: str, val_sequences: str | None) -> None:
+          base_weight: float, restart: bool, device: str, val_sequences: str | None) -> None:
     """Train a learned pipeline's weights on drives with ground truth; resumes when interrupted."""
     import torch
 
@@ -311,7 +312,8 @@ def train(data: Path, sequences: str, recipe: str, out: Path, encoder: Path | No
 
     config = TrainConfig(batch_size=batch_size, learning_rate=lr, max_epochs=epochs, patience=patience, seed=seed)
     trained = train_pipeline(recipe, data, parse_sequences(sequences), out, cache_dir=cache_dir, frames=frames, train_config=config,
-                             recipe_config=RecipeConfig(window=window, rotation_weight=rotation_weight, chained_weight=chained_weight),
+                             recipe_config=RecipeConfig(window=window, rotation_weight=rotation_weight, chained_weight=chained_weight,
+                                                           base_weight=base_weight),
                              encoder=_encoder_path(recipe, encoder), resume=not restart,
                              progress=True, stage_progress=tqdm_progress, device=device,
                              val_sequences=parse_sequences(val_sequences, "--val") if val_sequences else ())

@@ -445,3 +445,46 @@ def test_the_motion_gate_learns_to_leave_icp_along_its_degenerate_axis_only():
     share = out.weights[:, 0, 2:].detach()
     assert share[tunnel, 0].median() < 0.1 < 0.8 < share[~tunnel, 0].median()  # forward: DL-PE in the tunnel, ICP outside
     assert share[tunnel, 1].median() > 0.5  # lateral: ICP's, which is exact there too
+
+
+def test_the_base_loss_makes_the_gate_choose_while_the_head_trains_too():
+    """``base_weight`` adds exactly that many times the loss on the gate's mix of the branches,
+    before the head's correction; trained so, with the head training alongside, the gate takes
+    DL-PE forward in the tunnel and keeps ICP elsewhere."""
+    from inaf_batch.nn.bundle import LearnedOdometry
+    from inaf_batch.nn.model import mixed_motion
+    from inaf_batch.nn.pose import se3_from_vector
+    from inaf_batch.train.odometry import RecipeConfig, Trainable, make_loss
+
+    g = torch.Generator().manual_seed(3)
+    b, t = 16, 4
+    tunnel = (torch.arange(b) % 2 == 1)[:, None].expand(b, t)
+    truth = torch.zeros(b, t, 6, dtype=torch.float64)
+    truth[..., 0] = 0.5 + torch.rand(b, t, generator=g, dtype=torch.float64)
+    truth[..., 1] = 0.05 * torch.randn(b, t, generator=g, dtype=torch.float64)
+    icp_xi = truth.clone()
+    icp_xi[..., 0] = torch.where(tunnel, 0.1 * truth[..., 0], truth[..., 0])  # stalls along the axis
+    features = torch.randn(b, t, 18, generator=g)
+    features[..., 11] = torch.where(tunnel, -3.0, 3.0)  # the smallest eigenvalue of its normal matrix
+    dl = torch.randn(b, t, 16, generator=g)
+    dl[..., :6] = (truth + 0.05 * torch.randn(b, t, 6, generator=g, dtype=torch.float64)).float()
+    batch = {"icp": features, "base": se3_from_vector(icp_xi), "target": se3_from_vector(truth), "dl": dl,
+             "errors": torch.rand(b, t, 3, generator=g)}
+
+    net = _gated_net(1)
+    module = Trainable(LearnedOdometry(net.config, net), train_encoder=False)
+    plain, with_base = make_loss(RecipeConfig()), make_loss(RecipeConfig(base_weight=0.5))
+    share = module.outputs(batch).weights[..., 2:]
+    mixed = mixed_motion(batch["base"], dl[..., :6], share)
+    torch.testing.assert_close(with_base(module, batch) - plain(module, batch),
+                               0.5 * plain(lambda _: mixed, {"target": batch["target"]}))
+
+    loss = make_loss(RecipeConfig(base_weight=1.0))
+    optimiser = torch.optim.Adam(module.parameters(), lr=1e-2)
+    for _ in range(300):
+        optimiser.zero_grad()
+        loss(module, batch).backward()
+        optimiser.step()
+    share = module.outputs(batch).weights[..., 2:].detach()
+    assert share[tunnel][:, 0].median() < 0.1 < 0.8 < share[~tunnel][:, 0].median()
+    assert share[tunnel][:, 1].median() > 0.5  # lateral: ICP's, exact there too

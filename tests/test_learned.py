@@ -256,6 +256,10 @@ def test_train_command_refuses_an_encoder_it_cannot_use(drive_root, cache, tmp_p
         result = CliRunner().invoke(main, [*args, "--pipeline", recipe, "--encoder", str(resolve(encoder))])
         assert result.exit_code == 2 and says in result.output, result.output
         assert len(result.output.strip().splitlines()) == 1
+    for recipe, weight in (("direct", "1"), ("inaf", "-1")):  # only INAF's motion gate mixes the branches
+        result = CliRunner().invoke(main, [*args, "--pipeline", recipe, "--base-weight", weight])
+        assert result.exit_code == 2 and "--base-weight" in result.output, result.output
+        assert len(result.output.strip().splitlines()) == 1
 
 
 def test_tune_command_runs_a_small_hyperband_search(drive_root, cache, tmp_path):

@@ -130,13 +130,15 @@ class ModelConfig:
 
 class NetOutput(NamedTuple):
     """``relative``: ``base @ exp(correction)`` ``(B, T, 4, 4)``; ``correction`` ``(B, T, 6)``;
-    ``z``: fused features; ``weights``: fusion weights or None; ``state``: the LSTM state."""
+    ``z``: fused features; ``weights``: fusion weights or None; ``state``: the LSTM state;
+    ``base``: the motion the correction was applied to (under INAF's motion gate, the mix)."""
 
     relative: Tensor
     correction: Tensor
     z: Tensor
     weights: Tensor | None
     state: LstmState
+    base: Tensor | None = None
 
 
 def build_range_encoder(config: ModelConfig) -> RangeImageEncoder | RangeFlowEncoder:
@@ -242,7 +244,7 @@ class OdometryNet(nn.Module):
             base = torch.eye(4, dtype=correction.dtype, device=correction.device).expand(correction.shape[:-1] + (4, 4))
         elif base.shape != correction.shape[:-1] + (4, 4):
             raise ValueError(f"base has shape {tuple(base.shape)}, expected {tuple(correction.shape[:-1]) + (4, 4)}")
-        return NetOutput(apply_correction(base, correction), correction, fused.z, fused.weights, new_state)
+        return NetOutput(apply_correction(base, correction), correction, fused.z, fused.weights, new_state, base)
 
 
 def mixed_motion(icp: Tensor, dl_motion: Tensor, share: Tensor) -> Tensor:

@@ -41,7 +41,7 @@ from inaf_batch.geometry.range_image import RangeImageConfig, stack_pair
 from inaf_batch.nn.bundle import LearnedOdometry, load_learned
 from inaf_batch.nn.features import ICP_FEATURES
 from inaf_batch.nn.losses import pose_errors, pose_loss
-from inaf_batch.nn.model import ModelConfig
+from inaf_batch.nn.model import ModelConfig, NetOutput
 from inaf_batch.nn.pose import vector_from_se3
 from inaf_batch.nn.range_flow import THETA_DIM
 from inaf_batch.train.range_flow import FlowLossConfig, FlowTrainable, flow_loss
@@ -70,6 +70,11 @@ class RecipeConfig:
     alpha: float = 0.8  # (1 - alpha) MAE + alpha MSE
     rotation_weight: float = 20.0  # lambda: metres per radian in the loss
     chained_weight: float = 1.0  # weight of the same loss on the motions chained along the window
+    # INAF's motion gate: weight of the same losses on the mix of ICP's and DL-PE's motions before
+    # the head's correction. Trained through the head alone, the gate need not choose (the head
+    # makes up for a share left on a stalled ICP); so supervised, the gate itself takes each axis
+    # from the branch that reads it, and the head corrects what remains.
+    base_weight: float = 0.0
 
 
 @dataclass
@@ -182,6 +187,9 @@ class Trainable(torch.nn.Module):
         self.encoder = model.encoder if train_encoder else None
 
     def forward(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.outputs(batch).relative.to(batch["target"].dtype)
+
+    def outputs(self, batch: dict[str, torch.Tensor]) -> NetOutput:
         config = self.model.config
         dl = batch.get("dl")
         if self.encoder is not None:
@@ -190,7 +198,7 @@ class Trainable(torch.nn.Module):
             b, t = pairs.shape[:2]
             dl = self.encoder(pairs.flatten(0, 1)).view(b, t, -1)
         base = batch["base"] if config.base == "icp" else None
-        return self.net(batch["icp"], dl, base, errors=batch.get("errors")).relative.to(batch["target"].dtype)
+        return self.net(batch["icp"], dl, base, errors=batch.get("errors"))
 
 
 def _stats(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -309,14 +317,22 @@ def make_loss(recipe: RecipeConfig) -> Callable[[torch.nn.Module, dict[str, torc
     """The paper's loss on each pair's motion, plus (``chained_weight``) the same loss on the
     motions chained along the window. The per-pair loss alone barely sees a small constant bias
     (0.004 degrees of yaw a pair is lost in 0.02 degrees of noise), yet a bias is what integrates
-    into drift; chained, it grows along the window while the noise averages out."""
+    into drift; chained, it grows along the window while the noise averages out. With
+    ``base_weight``, the same again on the base the head corrects (INAF's mix of the branches)."""
 
-    def loss_fn(module: torch.nn.Module, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        pred, target = module(batch), batch["target"]
+    def motion_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         loss = pose_loss(pred, target, alpha=recipe.alpha, lam=recipe.rotation_weight)
         if recipe.chained_weight:
             loss = loss + recipe.chained_weight * pose_loss(chain(pred), chain(target), alpha=recipe.alpha, lam=recipe.rotation_weight)
         return loss
+
+    def loss_fn(module: torch.nn.Module, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        target = batch["target"]
+        if not recipe.base_weight:
+            return motion_loss(module(batch), target)
+        out = module.outputs(batch)
+        base = out.base.to(target.dtype)
+        return motion_loss(out.relative.to(target.dtype), target) + recipe.base_weight * motion_loss(base, target)
 
     return loss_fn
 
@@ -368,6 +384,8 @@ def train_pipeline(recipe: str, data: Path, sequences: Sequence[str], out: Path,
     stages load); resumable after an interruption. ``val_sequences``: drives to validate on
     (the best epoch is chosen by them; the model's statistics come from ``sequences`` only)
     instead of a fifth of the training drives' windows."""
+    if recipe_config.base_weight < 0 or (recipe_config.base_weight and recipe != "inaf"):
+        raise ConfigError("--base-weight", "a weight of 0 or more, and only for inaf, whose motion gate mixes the branches")
     out.mkdir(parents=True, exist_ok=True)
     overlap = sorted(set(sequences) & set(val_sequences))
     if overlap:
@@ -380,6 +398,8 @@ def train_pipeline(recipe: str, data: Path, sequences: Sequence[str], out: Path,
     trained_drives = drives[: len(sequences)]
     torch.manual_seed(train_config.seed)  # the net's initial weights too: torch's own seed differs from run to run
     model = build_model(recipe, trained_drives, params, encoder_from, None if dataset.dl is None else dataset.dl[: len(sequences)])
+    if recipe_config.base_weight and not model.config.motion_gate:
+        raise ConfigError("--base-weight", "only inaf on the flow DL-PE has a motion gate whose mix it can train")
     train_encoder = trains_encoder(recipe, encoder_from)
     flow = train_encoder and model.config.range_encoder == "flow"
     trainable: torch.nn.Module = FlowTrainable(model.encoder) if flow else Trainable(model, train_encoder=train_encoder)

@@ -35,10 +35,11 @@ $CLI train "${common[@]}" --pipeline icp_qe --out "$WORK/icp_qe"
 $CLI train "${common[@]}" --pipeline dl_pe --out "$WORK/dl_pe" --window 8 --batch-size 2 --epochs 16 --patience 3
 # the fusions, on dl_pe's frozen encoder; direct and inaf with the tunnels with turns, validated on drives of their own
 $CLI train "${common[@]}" --pipeline attention --out "$WORK/attention" --encoder "$WORK/dl_pe/dl_pe.pt"
-for name in direct inaf; do
-  $CLI train --data "$DATA" --train 00-08,11-14,25,27 --val 15-19,26 --cache-dir "$WORK/cache" --device "${DEVICE:-cpu}" \
-    --pipeline "$name" --out "$WORK/$name" --encoder "$WORK/dl_pe/dl_pe.pt"
-done
+fused=(--data "$DATA" --train 00-08,11-14,25,27 --val 15-19,26 --cache-dir "$WORK/cache" --device "${DEVICE:-cpu}" --encoder "$WORK/dl_pe/dl_pe.pt")
+$CLI train "${fused[@]}" --pipeline direct --out "$WORK/direct"
+# inaf: the loss also on its motion gate's mix of the branches, so that the gate itself leaves ICP
+# where ICP stalls; all 200 epochs (the validation loss is noisy), the best on the validation drives
+$CLI train "${fused[@]}" --pipeline inaf --out "$WORK/inaf" --base-weight 1 --patience 200
 for name in icp_qe dl_pe direct attention inaf; do
   cp "$WORK/$name/$name.pt" "inaf_batch/weights/$name.pt"
 done

@@ -22,8 +22,9 @@ from inaf_batch.backend.pose_graph import LoopEdge, PoseGraphConfig, optimize
 from inaf_batch.evaluation.report import compute_metrics
 from inaf_batch.geometry.frames import sensor_to_reference
 from inaf_batch.simulate import simulate
-from inaf_batch.stages.backend import BackendConfig, chosen_loops
-from inaf_batch.stages.tables import poses_column
+from inaf_batch.backend.edges import chosen_loops
+from inaf_batch.stages.backend import BackendConfig
+from inaf_batch.engine.tables import poses_column
 
 
 def timed_run(root: Path, sequence: str, out: Path, cache: Path, overrides: list[str], **kwargs) -> tuple[float, dict]:
@@ -43,7 +44,7 @@ def ground_truth_loops(root: Path, sequence: str, cache: Path, overrides: list[s
     truth = np.linalg.inv(to_gt) @ np.linalg.inv(gt[0]) @ gt @ to_gt  # sensor poses, first scan's frame
     odometry = poses_column(entries["odometry"].read_table(columns=["pose"]), "pose")
     loops = entries["loops"].read_table()
-    chosen = chosen_loops(loops, config.loop_threshold)
+    chosen = chosen_loops(loops.column("distance").to_pylist(), loops.column("verified").to_pylist(), config.loop_threshold)
     q, m = loops.column("query").to_numpy(), loops.column("match").to_numpy()
     edges = [LoopEdge(int(q[i]), int(m[i]), np.linalg.inv(truth[m[i]]) @ truth[q[i]]) for i in chosen]
     graph = optimize(odometry, edges, PoseGraphConfig(odometry_sigma=(config.rotation_sigma, config.translation_sigma),

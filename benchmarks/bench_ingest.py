@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 
 import inaf_batch
-from inaf_batch.sim.writers import DriveScan, write_mcap
+from inaf_batch.io.drive import DriveScan
+from inaf_batch.io.ros_logs import write_mcap
 from inaf_batch.sources.kitti import estimate_sweep_channels, read_bin
 from inaf_batch.sources.rosbag import McapSource
 

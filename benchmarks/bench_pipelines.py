@@ -16,8 +16,8 @@ import time
 from pathlib import Path
 
 import inaf_batch
-from inaf_batch.cache import CacheStore
-from inaf_batch.config import load_pipeline, with_loop_closure
+from inaf_batch.engine.cache import CacheStore
+from inaf_batch.engine.config import load_pipeline, with_loop_closure
 from inaf_batch.simulate import simulate
 
 PIPELINES = ("icp", "icp_qe", "direct", "attention", "inaf")

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from inaf_batch import api
-from inaf_batch.config import load_pipeline, with_loop_closure
+from inaf_batch.engine.config import load_pipeline, with_loop_closure
 
 
 @dataclass(frozen=True)

@@ -13,13 +13,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from inaf_batch import dag
-from inaf_batch.cache import CacheStore, default_cache_dir
-from inaf_batch.config import DEFAULT_PIPELINE, Pipeline, load_pipeline, parse_override
+from inaf_batch.engine import dag
+from inaf_batch.engine.cache import CacheStore, default_cache_dir
+from inaf_batch.engine.config import DEFAULT_PIPELINE, Pipeline, load_pipeline, parse_override
 from inaf_batch.errors import InputError
 from inaf_batch.export import export_run
 from inaf_batch.sources.base import FrameSelection, Source
 from inaf_batch.sources import detect
+from inaf_batch.stages import STAGES
 
 
 
@@ -77,7 +78,7 @@ def plan_run(
     source = open_source(input_path, sequence, frames, topic, gt_topic)
     store = CacheStore(cache_dir if cache_dir is not None else default_cache_dir())
     resolved = pipeline if isinstance(pipeline, Pipeline) else load_pipeline(pipeline)
-    return dag.plan(resolved, source, store, _overrides(overrides)), source, store, resolved
+    return dag.plan(resolved, STAGES, source, store, _overrides(overrides)), source, store, resolved
 
 
 def run(

@@ -14,7 +14,7 @@ from typing import Any
 import click
 
 from inaf_batch import __version__
-from inaf_batch.config import DEFAULT_PIPELINE
+from inaf_batch.engine.config import DEFAULT_PIPELINE
 from inaf_batch.errors import CacheError, ConfigError, InafError, InputError
 
 EXIT_INTERNAL = 1
@@ -162,7 +162,7 @@ def cache() -> None:
 
 
 def _store(cache_dir: Path | None) -> Any:
-    from inaf_batch.cache import CacheStore, default_cache_dir
+    from inaf_batch.engine.cache import CacheStore, default_cache_dir
 
     return CacheStore(cache_dir if cache_dir is not None else default_cache_dir())
 
@@ -398,7 +398,7 @@ def regress(kitti_root: Path, sequences: str, pipeline: str, out: Path, baseline
 def evaluate(gt_path: Path, est_path: Path, fmt: str, json_path: Path | None) -> None:
     """KITTI t_err / r_err (100-800 m segments), ATE and RPE of one trajectory against another."""
     from inaf_batch.evaluation.report import compute_metrics, metrics_markdown
-    from inaf_batch.evaluation.trajectory_io import read_trajectory
+    from inaf_batch.io.trajectories import read_trajectory
 
     gt = read_trajectory(gt_path, fmt)
     est = read_trajectory(est_path, fmt)

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import platform
 import re
 import shutil
@@ -21,15 +20,16 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from inaf_batch.cache import CacheEntry, pid_alive
-from inaf_batch.dag import StageRecord, release_free_memory
+from inaf_batch.engine.cache import CacheEntry, pid_alive
+from inaf_batch.engine.dag import StageRecord, release_free_memory
 from inaf_batch.errors import InputError
 from inaf_batch.evaluation.report import metrics_markdown, plot_segment_errors, plot_top_view
-from inaf_batch.evaluation.trajectory_io import write_kitti, write_tum
+from inaf_batch.io.atomic import atomic_path
+from inaf_batch.io.trajectories import write_kitti, write_tum
 from inaf_batch.geometry.frames import sensor_to_reference
-from inaf_batch.sim.writers import write_result_mcap
-from inaf_batch.stages.metrics import ground_truth
-from inaf_batch.stages.tables import fixed_column, fixed_values, poses_column
+from inaf_batch.io.ros_logs import write_result_mcap
+from inaf_batch.engine.readers import ground_truth
+from inaf_batch.engine.tables import fixed_column, fixed_values, poses_column
 
 TRAJECTORY_STAGES = ("odometry", "backend")  # the last of these in the run gives the exported trajectory
 _PACKAGES = ("inaf-batch", "numpy", "pyarrow", "open3d", "scipy", "gtsam", "torch", "click")
@@ -47,21 +47,17 @@ def versions() -> dict[str, str]:
 
 _OUTPUT_STEMS = ("trajectory_kitti", "trajectory_tum", "trajectory", "result", "manifest", "metrics", "segment_errors",
                  "fusion_weights", "map")
-# What _atomic names its temporary files (.STEM.tmp-PID.SUFFIX), and the folder a writer stages
+# What atomic_path names its temporary files (.STEM.tmp-PID.SUFFIX), and the folder a writer stages
 # beside such a name (..STEM.tmp-PID.SUFFIX.XXXXXXXX.partial); nothing else in --out is touched.
 _TMP_NAME = re.compile(rf"^\.\.?(?:{'|'.join(_OUTPUT_STEMS)})\.tmp-(\d+)(?:\.\w+)?(?:\.[^.]+\.partial)?$")
 
 
 def _atomic(path: Path, write: Callable[[Path], None]) -> None:
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")  # keeps the suffix for writers that read it
     try:
-        write(tmp)
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            write(tmp)
     except OSError as exc:
         raise InputError(path, f"cannot be written ({exc.strerror or exc})") from None
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def _prepare(out: Path) -> None:

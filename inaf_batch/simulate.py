@@ -11,7 +11,8 @@ from pathlib import Path
 from typing import Any
 
 from inaf_batch.errors import InputError
-from inaf_batch.sim import writers
+from inaf_batch.io.kitti_drive import write_kitti
+from inaf_batch.io.ros_logs import write_bag1, write_bag2, write_mcap
 from inaf_batch.sim.drive import DriveConfig, SimulatedDrive
 from inaf_batch.sim.scene import SCENE_KINDS, SEMANTIC_KITTI, SceneConfig
 from inaf_batch.sim.sensor import Hdl64Config
@@ -98,12 +99,12 @@ def simulate(
     if fmt == "kitti":
         seq = sequence or (trajectory.split(":", 1)[1] if trajectory.startswith("kitti:") else "00")
         semantic = (lambda scan: SEMANTIC_KITTI[scan.label]) if labels else None
-        _write(writers.write_kitti, scans, out, seq, KITTI_TR, overwrite=overwrite, labels=semantic)
+        _write(write_kitti, scans, out, seq, KITTI_TR, overwrite=overwrite, labels=semantic)
         return SimulationResult(out, out, seq, len(drive), time.perf_counter() - started)
     scans = (dataclasses.replace(scan, stamp=scan.stamp + ROS_EPOCH_S) for scan in scans)
     path = log_path(out, fmt, name)
     path.parent.mkdir(parents=True, exist_ok=True)
-    writer = {"mcap": writers.write_mcap, "bag1": writers.write_bag1, "bag2": writers.write_bag2}[fmt]
+    writer = {"mcap": write_mcap, "bag1": write_bag1, "bag2": write_bag2}[fmt]
     _write(writer, scans, path, overwrite=overwrite)
     return SimulationResult(path, path, None, len(drive), time.perf_counter() - started)
 

@@ -20,12 +20,12 @@ from inaf_batch.registration.alignment import (
     TooFewCorrespondences,
     alignment_energy,
     alignment_errors,
-    alignment_errors_torch,
     estimate_normals,
     find_correspondences,
     index_cloud,
     subsample_indices,
 )
+from inaf_batch.nn.losses import alignment_energy_torch, alignment_errors_torch
 from inaf_batch.sources.kitti import read_bin
 
 KITTI_DIR = Path(__file__).parent / "data" / "kitti_real_00_f01-10" / "sequences" / "00" / "velodyne"
@@ -113,7 +113,7 @@ def test_hand_computed_losses():
     np.testing.assert_allclose(got.numpy(), alignment_errors(pose, c), rtol=0, atol=1e-10)
     assert alignment_energy(alignment_errors(pose, c)) == pytest.approx(expected.sum(), abs=1e-14)
     assert alignment_energy(expected, (1.0, 0.0, 2.0)) == pytest.approx(expected[0] + 2 * expected[2], abs=1e-14)
-    assert float(alignment_energy(got)) == pytest.approx(expected.sum(), abs=1e-12)
+    assert float(alignment_energy_torch(got)) == pytest.approx(expected.sum(), abs=1e-12)
 
 
 def test_torch_keeps_dtype_and_gradient_reaches_pose():
@@ -122,7 +122,7 @@ def test_torch_keeps_dtype_and_gradient_reaches_pose():
     e = alignment_errors_torch(P, c)
     assert e.dtype == torch.float32
     np.testing.assert_allclose(e.detach().numpy(), alignment_errors(pose, c), atol=1e-6)
-    alignment_energy(e).backward()
+    alignment_energy_torch(e).backward()
     assert P.grad is not None and torch.isfinite(P.grad).all() and P.grad.abs().sum() > 0
 
 
@@ -185,12 +185,12 @@ def test_indexed_clouds_give_the_same_correspondences_as_arrays():
 def test_stage_clouds_are_the_subsample_of_iter_points(tmp_path):
     """The stage gathers its subsample from the value arrays, batch by batch: the same points, bit
     for bit, as the full scan from ``iter_points`` indexed by the seeded subsample."""
-    from inaf_batch.cache import CacheStore
-    from inaf_batch.schemas import load_schema
+    from inaf_batch.engine.cache import CacheStore
+    from inaf_batch.engine.schemas import load_schema
     from inaf_batch.sources.base import Scan
     from inaf_batch.stages.alignment import _indexed_clouds
     from inaf_batch.stages.ingest import scans_batch
-    from inaf_batch.stages.tables import iter_points
+    from inaf_batch.engine.tables import iter_points
 
     rng, count = np.random.default_rng(5), 300
     sizes = [1000, 120, 301, 2000, 300, 5, 999, 1500, 640, 2500, 450]  # above, at and below count

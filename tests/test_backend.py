@@ -61,7 +61,7 @@ def test_loop_is_found_verified_and_closed_and_backend_reruns_alone(loop_drive, 
     assert metrics["loops_accepted"] >= 1 and metrics["odometry_ate_rmse_m"] is not None
     # the loop must not spread an error of the odometry's start over the whole drive (it did: 2.4x on the demo)
     assert metrics["ate_rmse_m"] <= 1.1 * metrics["odometry_ate_rmse_m"], metrics
-    from inaf_batch.cache import CacheStore
+    from inaf_batch.engine.cache import CacheStore
 
     store = CacheStore(cache)
     keys = {r.name: r.key for r in first.records}
@@ -101,7 +101,7 @@ def test_loop_is_found_verified_and_closed_and_backend_reruns_alone(loop_drive, 
 
 
 def test_voxel_map_keeps_the_first_point_of_each_voxel_across_merges():
-    from inaf_batch.mapping import VoxelMap
+    from inaf_batch.backend.global_map import VoxelMap
 
     rng = np.random.default_rng(0)
     scans = [np.column_stack([rng.uniform(-5, 5, (500, 3)), np.full(500, float(k))]).astype(np.float32) for k in range(7)]
@@ -121,7 +121,7 @@ def test_voxel_map_keeps_the_first_point_of_each_voxel_across_merges():
 
 
 def test_voxel_map_matches_a_brute_force_first_point_per_voxel():
-    from inaf_batch.mapping import VoxelMap
+    from inaf_batch.backend.global_map import VoxelMap
 
     rng = np.random.default_rng(1)
     voxels = VoxelMap(0.5, merge_every=4)
@@ -147,17 +147,3 @@ def test_map_scans_thinning_cuts_range_and_keeps_the_first_point_per_voxel():
     kept = thin(points, MapScansConfig(voxel=0.5, max_range=60.0))
     np.testing.assert_array_equal(kept[:, 3], [1.0, 3.0])
 
-
-def test_quality_sigmas_grow_where_the_icp_saw_less_and_stay_within_the_clip():
-    import pyarrow as pa
-
-    from inaf_batch.stages.backend import quality_sigmas
-    from inaf_batch.stages.tables import fixed_column
-
-    eigenvalues = np.array([[0.0] * 6, [100.0] * 6, [100.0] * 6, [1.0] * 6, [1e6] * 6])  # first row: the first scan
-    table = pa.table({"eigenvalues": fixed_column(eigenvalues, 6), "inlier_rmse": pa.array([0.0, 0.05, 0.05, 0.05, 0.05])})
-    sigmas = quality_sigmas(table, rotation=1e-4, translation=3e-2, clip=3.0)
-    assert sigmas.shape == (4, 6)
-    np.testing.assert_allclose(sigmas[:2], [[1e-4] * 3 + [3e-2] * 3] * 2)  # the median edge keeps the fixed sigmas
-    np.testing.assert_allclose(sigmas[2], [3e-4] * 3 + [9e-2] * 3)  # 100x less information: clipped at 3x
-    np.testing.assert_allclose(sigmas[3], [1e-4 / 3] * 3 + [1e-2] * 3)  # far more: clipped at 1/3

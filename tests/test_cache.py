@@ -11,10 +11,10 @@ import time
 import pyarrow as pa
 import pytest
 
-from inaf_batch import cache
-from inaf_batch.cache import CacheStore
+from inaf_batch.engine import cache
+from inaf_batch.engine.cache import CacheStore
 from inaf_batch.errors import SchemaError
-from inaf_batch.schemas import load_schema
+from inaf_batch.engine.schemas import load_schema
 
 SCHEMA = load_schema("frame_errors")
 
@@ -102,7 +102,7 @@ def test_a_damaged_entry_is_detected_and_removed(tmp_path, damage):
 
 
 def test_a_verified_entry_is_not_hashed_again_until_a_file_changes(tmp_path, monkeypatch):
-    import inaf_batch.cache as cache
+    import inaf_batch.engine.cache as cache
 
     store = CacheStore(tmp_path)
     entry = _write(store)
@@ -140,7 +140,7 @@ def test_gc_removes_leftovers_of_dead_runs(tmp_path):
 
 _HOLD_LOCK = """
 import sys, time
-from inaf_batch.cache import CacheStore
+from inaf_batch.engine.cache import CacheStore
 store = CacheStore(sys.argv[1])
 with store.lock("metrics", "k1"):
     print("locked", flush=True)

@@ -19,9 +19,9 @@ from pathlib import Path
 import pyarrow as pa
 import pytest
 
-from inaf_batch import cache
-from inaf_batch.cache import CacheStore, Owner, owner_alive, process_start
-from inaf_batch.schemas import load_schema
+from inaf_batch.engine import cache
+from inaf_batch.engine.cache import CacheStore, Owner, owner_alive, process_start
+from inaf_batch.engine.schemas import load_schema
 
 SCHEMA = load_schema("frame_errors")
 REPO = Path(__file__).resolve().parents[1]

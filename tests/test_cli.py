@@ -155,7 +155,7 @@ def test_help_tells_every_command():
 def test_eval_agrees_with_the_devkit_on_real_ground_truth(tmp_path):
     """`inaf-batch eval` on real KITTI 04 ground truth with injected drift against the literal
     devkit transcription in test_kitti_metric."""
-    from inaf_batch.evaluation.trajectory_io import write_kitti
+    from inaf_batch.io.trajectories import write_kitti
     from tests.test_kitti_metric import devkit_calc_sequence_errors, devkit_save_stats, inject_drift, load_gt
 
     gt = load_gt("04")

@@ -60,6 +60,9 @@ def package_copy(tmp_path, kitti_copy):
         ("backend/scan_context.py", "ring_key", {"loops", "backend", "map", "metrics"}),
         ("registration/icp.py", "kernel_weights", {"icp_qe", "odometry", "loops", "backend", "map_scans", "map", "metrics"}),
         ("evaluation/kitti_metric.py", "kitti_errors", {"metrics"}),
+        ("backend/edges.py", "chosen_loops", {"loops", "backend", "map", "metrics"}),  # loops reads its drift gate
+        # the engine's table readers compute what goes into entries: unlike its plumbing, they are keyed
+        ("engine/readers.py", "ground_truth", {"metrics"}),
     ],
 )
 def test_an_edited_function_rekeys_its_stage_and_what_follows(package_copy, module, function, recomputed):
@@ -73,13 +76,13 @@ def test_a_comment_or_the_engine_changes_no_key(package_copy):
     site, root, cwd = package_copy
     before = _keys(site, root, cwd)
     _edit_function(site / "inaf_batch" / "backend" / "pose_graph.py", "_sigmas", "# only a comment")
-    _edit_function(site / "inaf_batch" / "cache.py", "file_sha256", "edited = 1")  # the engine moves data
+    _edit_function(site / "inaf_batch" / "engine" / "cache.py", "file_sha256", "edited = 1")  # the engine moves data
     assert _keys(site, root, cwd) == before
 
 
 def _forget_digests(monkeypatch) -> None:
     """This process's digests and imports forgotten, as in a new process."""
-    from inaf_batch import code_digest
+    from inaf_batch.engine import code_digest
 
     monkeypatch.setattr(code_digest, "_MEMO", {})
     for cached in (code_digest._imports_of, code_digest._file_digest, code_digest._bytes_digest):
@@ -87,7 +90,7 @@ def _forget_digests(monkeypatch) -> None:
 
 
 def test_the_digests_are_remembered_beside_the_cache_and_an_unreadable_memo_is_recomputed(tmp_path, monkeypatch):
-    from inaf_batch import code_digest
+    from inaf_batch.engine import code_digest
 
     roots = ("inaf_batch.stages.icp_qe",)
     memo = tmp_path / "cache" / "code-digests.json"

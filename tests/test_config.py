@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import pytest
 
-from inaf_batch.config import build_section, load_pipeline, parse_override, stable_hash
+from inaf_batch.engine.config import build_section, load_pipeline, parse_override, stable_hash
 from inaf_batch.errors import ConfigError
 from inaf_batch.stages.ingest import IngestConfig
 from inaf_batch.stages.metrics import MetricsConfig
@@ -40,7 +40,7 @@ def test_shipped_pipeline_loads():
 
 
 def test_loop_closure_variant_adds_or_removes_the_backend_stages():
-    from inaf_batch.config import load_pipeline, with_loop_closure
+    from inaf_batch.engine.config import load_pipeline, with_loop_closure
 
     icp = load_pipeline("icp")
     closed = with_loop_closure(icp, True)

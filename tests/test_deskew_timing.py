@@ -19,7 +19,7 @@ from inaf_batch.registration.deskew import DeskewingOdometry
 from inaf_batch.registration.icp import ScanToMapOdometry
 from inaf_batch.sim.drive import DriveConfig, SimulatedDrive
 from inaf_batch.sim.sensor import Hdl64Config
-from inaf_batch.sim.writers import write_mcap
+from inaf_batch.io.ros_logs import write_mcap
 from inaf_batch.simulate import ROS_EPOCH_S
 
 # KITTI 07 from 12.0 to 14.5 s: a 30 deg/s turn at 4.7 m/s, where the sweep matters most
@@ -121,9 +121,9 @@ def gap_run(with_a_gap, tmp_path_factory):
 
 
 def test_a_dropped_frame_through_the_mcap_source_and_the_stages(gap_run, with_a_gap, scans_10hz):
-    from inaf_batch.cache import CacheStore
+    from inaf_batch.engine.cache import CacheStore
     from inaf_batch.stages.deskewed_scans import iter_deskewed_points
-    from inaf_batch.stages.tables import poses_column
+    from inaf_batch.engine.tables import poses_column
 
     result, cache = gap_run
     store = CacheStore(cache)

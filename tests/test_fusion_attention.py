@@ -294,7 +294,7 @@ def _adapting_drive(n: int = 12, m: int = 40, motion_gate: bool = False):
 def _adapting_reference(model, icp, dl, base, errors, feedback, config):
     """The adaptation run plainly: the whole net at every evaluation, then once more for the output."""
     from inaf_batch.nn.adapt import OnlineAdapter
-    from inaf_batch.registration.alignment import alignment_energy, alignment_errors_torch
+    from inaf_batch.nn.losses import alignment_energy_torch, alignment_errors_torch
 
     adapter = OnlineAdapter(model.net.fusion.gate_parameters(), config)
     row = lambda a, t, dtype: torch.as_tensor(a[t : t + 1], dtype=dtype).unsqueeze(0)  # noqa: E731
@@ -305,7 +305,7 @@ def _adapting_reference(model, icp, dl, base, errors, feedback, config):
         overlap, pairs = feedback[t]
 
         def energy(args=args, e=e, pairs=pairs, state=state) -> torch.Tensor:
-            return alignment_energy(alignment_errors_torch(model.net(*args, state, errors=e).relative[0, 0], pairs))
+            return alignment_energy_torch(alignment_errors_torch(model.net(*args, state, errors=e).relative[0, 0], pairs))
 
         if pairs is not None:
             results.append(adapter.adapt(energy, overlap))

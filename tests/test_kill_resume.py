@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from inaf_batch.cache import CacheStore
+from inaf_batch.engine.cache import CacheStore
 
 from .faults import cli, command, copy_drive, environment, outputs
 

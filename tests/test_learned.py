@@ -16,7 +16,7 @@ import inaf_batch
 from inaf_batch.errors import ConfigError, InputError
 from inaf_batch.nn.bundle import LearnedOdometry, load_learned
 from inaf_batch.simulate import simulate
-from inaf_batch.stages.tables import poses_column
+from inaf_batch.engine.tables import poses_column
 from inaf_batch.train.odometry import RecipeConfig, build_model, load_drive, model_config, parse_sequences, train_pipeline
 from inaf_batch.train.trainer import TrainConfig
 
@@ -142,7 +142,7 @@ def test_an_untrained_head_falls_back_to_icp_exactly(drive_root, cache, tmp_path
     model.save(path, {"note": "untrained"})
     result = inaf_batch.run(drive_root, sequence="00", pipeline="icp_qe", out=tmp_path / "out", cache_dir=cache,
                             overrides={"fusion.weights": str(path)})
-    from inaf_batch.cache import CacheStore
+    from inaf_batch.engine.cache import CacheStore
 
     store = CacheStore(cache)
     keys = {r.name: r.key for r in result.records}
@@ -301,7 +301,7 @@ def test_inaf_pipeline_adapts_online_and_keeps_its_weights(trained_inaf, drive_r
         result = inaf_batch.run(drive_root, sequence="01", pipeline="inaf", out=tmp_path / f"adapt-{adapt}", cache_dir=cache,
                                 overrides={"dl_pe.weights": weights, "fusion.weights": weights, "fusion.adapt": adapt})
         runs[adapt] = result
-    from inaf_batch.cache import CacheStore
+    from inaf_batch.engine.cache import CacheStore
 
     store = CacheStore(cache)
     entries = {a: store.lookup("fusion", {r.name: r.key for r in run.records}["fusion"]) for a, run in runs.items()}
@@ -318,8 +318,8 @@ def test_adaptation_lowers_the_alignment_error_of_pairs_never_trained_on(trained
     """Each pair of drive 01 (INAF trained on 00 only): the adapted gate's prediction aligns at
     least as well and better on some, the gate stays within its bound, and reset restores it."""
     from inaf_batch.nn.adapt import AdaptConfig, OnlineAdapter
-    from inaf_batch.registration.alignment import alignment_energy, alignment_errors_torch
-    from inaf_batch.stages.fusion import iter_feedback
+    from inaf_batch.nn.losses import alignment_energy_torch, alignment_errors_torch
+    from inaf_batch.engine.readers import iter_feedback
     from inaf_batch.train.odometry import encoder_features
 
     model = load_learned(trained_inaf)
@@ -340,7 +340,7 @@ def test_adaptation_lowers_the_alignment_error_of_pairs_never_trained_on(trained
         e = torch.from_numpy(drive.errors[t : t + 1])[None]
 
         def energy(args=args, e=e, pairs=pairs) -> torch.Tensor:
-            return alignment_energy(alignment_errors_torch(model.net(*args, errors=e).relative[0, 0], pairs))
+            return alignment_energy_torch(alignment_errors_torch(model.net(*args, errors=e).relative[0, 0], pairs))
 
         adapter.reset()
         result = adapter.adapt(energy, overlap)

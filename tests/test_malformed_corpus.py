@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from inaf_batch.cache import CacheStore
+from inaf_batch.engine.cache import CacheStore
 from inaf_batch.cli import main
 
 CORPUS = Path(__file__).parent / "corpus"

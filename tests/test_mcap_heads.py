@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from inaf_batch.sim.writers import write_mcap
+from inaf_batch.io.ros_logs import write_mcap
 from inaf_batch.sources.mcap_heads import CloudHead, HeadError, parse_cloud_head
 from inaf_batch.sources.rosbag import McapSource
 from tests.test_ros_sources import PC2, check_source, drive  # noqa: F401 - the fixture

@@ -195,14 +195,13 @@ def test_a_failed_reader_lets_the_stages_beside_it_commit(kitti_copy, tmp_path, 
     computed in the same task, still commit; no stage after them starts, nothing half written stays."""
     import dataclasses
 
-    from inaf_batch import dag
-
     def broken(ctx):
         next(iter(ctx.inputs["range_image"].iter_batches()))
         raise InputError("dl_pe", "broken on purpose")
 
-    stages = dag.registry()
-    monkeypatch.setitem(dag._REGISTRY, "dl_pe", dataclasses.replace(stages["dl_pe"], compute=broken))
+    from inaf_batch.stages import STAGES
+
+    monkeypatch.setitem(STAGES, "dl_pe", dataclasses.replace(STAGES["dl_pe"], compute=broken))
     root = kitti_copy(FRAMES)
     with pytest.raises(InputError, match="broken on purpose"):
         inaf_batch.run(root, sequence="00", pipeline="inaf", out=tmp_path / "out", cache_dir=tmp_path / "cache", overrides=["ingest.row_group_scans=1"])

@@ -32,7 +32,7 @@ FAST = ("--pipeline", "icp", "--set", "icp_qe.voxel_size=1.5")  # first, so that
 def _simulate(root: Path, sequence: str, frames: tuple[int, int]) -> None:
     """A drive as `inaf-batch simulate --format kitti` writes it, with a quarter of the HDL-64's
     columns (500 a turn): four times faster to simulate and to register, enough for ICP."""
-    from inaf_batch.sim import writers
+    from inaf_batch.io.kitti_drive import write_kitti
     from inaf_batch.sim.drive import DriveConfig, SimulatedDrive
     from inaf_batch.sim.scene import SceneConfig
     from inaf_batch.sim.sensor import Hdl64Config
@@ -43,7 +43,7 @@ def _simulate(root: Path, sequence: str, frames: tuple[int, int]) -> None:
     config = DriveConfig(trajectory=trajectory, frames=frames, seed=1, scene=SceneConfig(kind=_default_scene(trajectory), seed=1),
                          sensor=Hdl64Config(azimuth_steps=500))
     drive = SimulatedDrive(config)
-    writers.write_kitti(map(drive.motion_compensated, drive.scans()), root, sequence, KITTI_TR, overwrite=False)
+    write_kitti(map(drive.motion_compensated, drive.scans()), root, sequence, KITTI_TR, overwrite=False)
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import inaf_batch
-from inaf_batch.sim.writers import write_bag1, write_mcap
+from inaf_batch.io.ros_logs import write_bag1, write_mcap
 from inaf_batch.sources.kitti import read_calib
 
 from .test_ros_sources import EPOCH, FRAMES, PC2, SEQ, cloud_msg, drive, organised_float64, write_ros2_mcap  # noqa: F401

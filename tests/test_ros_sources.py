@@ -1,5 +1,5 @@
 """The ROS sources (bare MCAP, ROS 1 bags, ROS 2 bag folders) and ``open_source``, on REAL KITTI
-00 scans written by the real writers (``inaf_batch.sim.writers``) and, for layouts the writers
+00 scans written by the real writers (``inaf_batch.io``) and, for layouts the writers
 do not produce, by ``mcap_ros2``'s and ``mcap``'s own writers; every bad input a user brings
 must become an InputError naming the file."""
 
@@ -16,7 +16,8 @@ from scipy.spatial.transform import Rotation, Slerp
 from inaf_batch.errors import InputError
 from inaf_batch.geometry.dual_quaternion import quaternion_from_matrix
 from inaf_batch.geometry.se3 import kitti_lines_to_poses, orthonormalize
-from inaf_batch.sim.writers import DriveScan, ros1_typestore, ros2_msgdef, ros2_typestore, write_bag1, write_bag2, write_mcap
+from inaf_batch.io.drive import DriveScan
+from inaf_batch.io.ros_logs import ros1_typestore, ros2_msgdef, ros2_typestore, write_bag1, write_bag2, write_mcap
 from inaf_batch.sources import rosbag
 from inaf_batch.sources.base import FrameSelection
 from inaf_batch.sources.detect import open_source

@@ -17,7 +17,8 @@ from click.testing import CliRunner
 
 from inaf_batch.cli import main
 from inaf_batch.geometry.se3 import kitti_lines_to_poses, orthonormalize
-from inaf_batch.sim.writers import DriveScan, write_mcap
+from inaf_batch.io.drive import DriveScan
+from inaf_batch.io.ros_logs import write_mcap
 from inaf_batch.sources.kitti import estimate_sweep_channels, read_calib
 
 from .conftest import REAL_KITTI

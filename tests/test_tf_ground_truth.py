@@ -17,7 +17,8 @@ from scipy.spatial.transform import Rotation, Slerp
 from inaf_batch.cli import main
 from inaf_batch.errors import InputError
 from inaf_batch.geometry.se3 import inverse, make_pose
-from inaf_batch.sim.writers import DriveScan, _RosbagsSink, _stream_ros, _Topics, _translation_quaternion, ros1_typestore, ros2_typestore
+from inaf_batch.io.drive import DriveScan
+from inaf_batch.io.ros_logs import _RosbagsSink, _stream_ros, _Topics, _translation_quaternion, ros1_typestore, ros2_typestore
 from inaf_batch.sources.base import FrameSelection
 from inaf_batch.sources.detect import open_source
 from inaf_batch.sources.ground_truth import ODOMETRY, TF_MESSAGE

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from inaf_batch.errors import InputError
-from inaf_batch.evaluation import trajectory_io as tio
+from inaf_batch.io import trajectories as tio
 from inaf_batch.geometry import se3
 
 GT_04 = Path(__file__).resolve().parents[1] / "inaf_batch" / "data" / "kitti_gt_poses" / "04.txt"

@@ -16,7 +16,9 @@ from rosbags.highlevel import AnyReader
 from inaf_batch.errors import InputError
 from inaf_batch.geometry.dual_quaternion import matrix_from_quaternion
 from inaf_batch.geometry.se3 import kitti_lines_to_poses, orthonormalize
-from inaf_batch.sim.writers import DriveScan, write_bag1, write_bag2, write_kitti, write_mcap
+from inaf_batch.io.drive import DriveScan
+from inaf_batch.io.kitti_drive import write_kitti
+from inaf_batch.io.ros_logs import write_bag1, write_bag2, write_mcap
 from inaf_batch.sources.kitti import KittiSource, estimate_sweep_channels, locate, read_calib
 
 from .conftest import REAL_KITTI

@@ -227,7 +227,7 @@ class _Pair:
 def _adapt_pair(model: LearnedOdometry, adapter: OnlineAdapter, pair: _Pair, state: Any, overlap: float,
                 correspondences: Any) -> tuple[NetOutput | None, AdaptResult]:
     """Adapt the gate on one pair; its prediction with the gate it ends with (None when skipped)."""
-    from inaf_batch.registration.alignment import alignment_energy, alignment_errors_torch
+    from inaf_batch.nn.losses import alignment_energy_torch, alignment_errors_torch
 
     fixed = _as_tensors(correspondences)
     seen: list[tuple[NetOutput, torch.Tensor | None]] = []  # each evaluation's output and full gate
@@ -236,7 +236,7 @@ def _adapt_pair(model: LearnedOdometry, adapter: OnlineAdapter, pair: _Pair, sta
         out = pair.predict(model, state)
         seen.append((_detached(out), model.net.fusion.last_gate))
         with _one_thread():  # ~10k correspondences: a second thread made each product 5-10x slower
-            return alignment_energy(alignment_errors_torch(out.relative[0, 0], fixed))
+            return alignment_energy_torch(alignment_errors_torch(out.relative[0, 0], fixed))
 
     result = adapter.adapt(energy, overlap)
     if result.skipped:

@@ -13,7 +13,6 @@ import hashlib
 import io
 import json
 import os
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +22,7 @@ import torch
 from torch import Tensor, nn
 
 from inaf_batch.errors import InputError
+from inaf_batch.io.atomic import write_bytes
 
 __all__ = ["FORMAT", "VERSION", "Checkpoint", "file_sha256", "load_checkpoint", "save_checkpoint"]
 
@@ -73,27 +73,7 @@ def save_checkpoint(path: str | os.PathLike[str], modules: Mapping[str, nn.Modul
     torch.save(obj, buf)
     data = buf.getvalue()
 
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    try:  # make the rename durable; not possible on every platform/filesystem
-        dfd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:
-        pass
+    write_bytes(path, data, durable=True)
     return hashlib.sha256(data).hexdigest()
 
 

@@ -21,11 +21,12 @@ estimated pose.  It is not the symmetric / generalised-ICP form
 depends on the rotation only, which is what it adds to the other two.
 
 Correspondences are found once, at an initial guess, and then held fixed, so
-the losses are smooth functions of the pose (differentiable in
-:func:`alignment_errors_torch`).  Normals are PCA normals of the ``k``
-nearest neighbours, oriented towards the sensor (the cloud's origin); the
-source normals are further flipped to agree with the target normals under
-the guess, since the plane-to-plane term is sign-sensitive.
+the losses are smooth functions of the pose (differentiable in torch:
+:func:`inaf_batch.nn.losses.alignment_errors_torch`).  Normals are PCA
+normals of the ``k`` nearest neighbours, oriented towards the sensor (the
+cloud's origin); the source normals are further flipped to agree with the
+target normals under the guess, since the plane-to-plane term is
+sign-sensitive.
 
 Cost, measured on KITTI 00 frames 1 -> 0 (~121k / ~122k points, 2048 source
 points, k = 10, one thread, 2 shared cores): ``find_correspondences`` takes
@@ -40,7 +41,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 from scipy.spatial import cKDTree
 
 from inaf_batch.errors import InafError
@@ -53,7 +53,6 @@ __all__ = [
     "TooFewCorrespondences",
     "alignment_energy",
     "alignment_errors",
-    "alignment_errors_torch",
     "estimate_normals",
     "find_correspondences",
     "index_cloud",
@@ -198,26 +197,6 @@ def alignment_errors(pose: np.ndarray, c: Correspondences) -> np.ndarray:
     return np.array([point.mean(), plane.mean(), orient.mean()])
 
 
-def alignment_errors_torch(pose: torch.Tensor, c: Correspondences) -> torch.Tensor:
-    """Differentiable :func:`alignment_errors`: (3,) tensor in ``pose``'s dtype, gradients flow to ``pose``."""
-
-    def as_t(a: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(a, dtype=pose.dtype, device=pose.device)
-
-    R, t = pose[:3, :3], pose[:3, 3]
-    p, q, n_q, n_p = as_t(c.source), as_t(c.target), as_t(c.target_normals), as_t(c.source_normals)
-    r = p @ R.T + t - q
-    point = (r * r).sum(dim=1)
-    plane = (r * n_q).sum(dim=1) ** 2
-    dn = n_p @ R.T - n_q
-    orient = (dn * dn).sum(dim=1)
-    return torch.stack([point.mean(), plane.mean(), orient.mean()])
-
-
-def alignment_energy(
-    errors: np.ndarray | torch.Tensor, weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
-) -> float | torch.Tensor:
-    """Weighted sum of the three losses: the paper's ``E`` (all weights 1); numpy or torch in, same kind out."""
-    if isinstance(errors, torch.Tensor):
-        return (errors * torch.as_tensor(weights, dtype=errors.dtype, device=errors.device)).sum()
+def alignment_energy(errors: np.ndarray, weights: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> float:
+    """Weighted sum of the three losses: the paper's ``E`` (all weights 1)."""
     return float(np.dot(np.asarray(errors, dtype=np.float64), np.asarray(weights, dtype=np.float64)))

@@ -6,15 +6,15 @@ before anything runs."""
 from __future__ import annotations
 
 import json
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from inaf_batch.config import names_a_file
+from inaf_batch.engine.config import names_a_file
 from inaf_batch.errors import InputError
+from inaf_batch.io import atomic
 from inaf_batch.regression import report
 from inaf_batch.regression.executors import Executor
 from inaf_batch.regression.plots import write_plots
@@ -101,7 +101,7 @@ def check_request(request: RegressionRequest) -> tuple[RegressionRequest, report
     baseline = None
     if request.baseline is not None and (Path(request.baseline).is_file() or not request.update_baseline):
         baseline = report.load_baseline(Path(request.baseline))
-    from inaf_batch.cache import default_cache_dir
+    from inaf_batch.engine.cache import default_cache_dir
 
     pipeline = request.pipeline
     if names_a_file(pipeline):
@@ -130,11 +130,12 @@ def _check_frames(frames: str | None) -> None:
 def _check_pipeline(pipeline: str, overrides: tuple[str, ...]) -> None:
     """The pipeline file and every --set against the stages' config sections, without a source:
     a typo fails here once instead of in every sequence."""
-    from inaf_batch import dag
-    from inaf_batch.config import build_section, load_pipeline, parse_override
+    from inaf_batch.engine import dag
+    from inaf_batch.engine.config import build_section, load_pipeline, parse_override
+    from inaf_batch.stages import STAGES
 
     resolved = load_pipeline(pipeline)
-    stages = dag.ordered_stages(resolved)
+    stages = dag.ordered_stages(resolved, STAGES)
     by_section = dag.split_overrides([parse_override(text) for text in overrides], (s.name for s in stages))
     if "metrics" not in resolved.stages:
         raise InputError(resolved.path, "has no metrics stage: a regression needs the metrics")
@@ -190,8 +191,8 @@ def _conclude(request: RegressionRequest, baseline: report.Baseline | None, exec
     written = _update_baseline(request, document, failed)
     plots = write_plots(request.out, outcomes, document["aggregate"]["per_length"])
     files = (request.out / "regression.json", request.out / "regression.md")
-    _write_atomic(files[0], json.dumps(document, indent=2) + "\n")
-    _write_atomic(files[1], report.markdown(document, comparison, plots))
+    atomic.write_text(files[0], json.dumps(document, indent=2) + "\n")
+    atomic.write_text(files[1], report.markdown(document, comparison, plots))
     return RegressionReport(document, comparison, failed, written, exit_code, files)
 
 
@@ -205,7 +206,7 @@ def _update_baseline(request: RegressionRequest, document: dict[str, Any], faile
         return None
     baseline = {k: v for k, v in document.items() if k not in ("baseline", "exit_code", "update_baseline")}
     request.baseline.parent.mkdir(parents=True, exist_ok=True)
-    _write_atomic(request.baseline, json.dumps(baseline, indent=2) + "\n")
+    atomic.write_text(request.baseline, json.dumps(baseline, indent=2) + "\n")
     document["baseline_written"] = str(request.baseline)
     return request.baseline
 
@@ -226,7 +227,3 @@ def _versions(executor: Executor, outcomes: list[SequenceOutcome]) -> dict[str, 
     return found
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)

@@ -78,7 +78,7 @@ def _run(task: SequenceTask, started: float) -> SequenceOutcome:
     import numpy as np
 
     from inaf_batch import api
-    from inaf_batch.evaluation.trajectory_io import read_trajectory
+    from inaf_batch.io.trajectories import read_trajectory
 
     source = api.open_source(task.kitti_root, sequence=task.sequence, frames=task.frames)
     if source.gt_poses is None:

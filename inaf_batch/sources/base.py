@@ -65,6 +65,11 @@ class Source(Protocol):
     @property
     def gt_frame(self) -> str: ...
 
+    @property
+    def dropped_nonfinite(self) -> int: ...  # non-finite points the reader itself dropped so far (ROS decoders)
+
+    def validate(self) -> None: ...  # reads the small files now, so that bad input fails before any scan
+
     def fingerprint(self) -> str: ...
 
     def scans(self) -> Iterator[Scan]: ...

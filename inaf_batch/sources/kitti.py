@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from inaf_batch.errors import InputError
-from inaf_batch.evaluation.trajectory_io import read_trajectory
+from inaf_batch.io.trajectories import read_trajectory
 from inaf_batch.sources.base import FrameSelection, Scan
 
 POINT_BYTES = 16  # float32 x, y, z, intensity
@@ -173,6 +173,11 @@ class KittiSource:
         if len(poses) != len(self._all_bins):
             raise InputError(self.layout.poses_file, f"has {len(poses)} poses for {len(self._all_bins)} scans")
         return poses[self._index.start : self._index.stop]
+
+    @property
+    def dropped_nonfinite(self) -> int:
+        """Always 0: a .bin is read whole, and ingest drops its non-finite points itself."""
+        return 0
 
     def validate(self) -> None:
         """Read the small files now, so a bad one fails before any scan is processed."""

@@ -65,7 +65,7 @@ from inaf_batch.errors import InafError, InputError
 from inaf_batch.sources.base import FrameSelection, Scan
 from inaf_batch.sources.ground_truth import (GT_TYPES, ODOMETRY, POSE_TYPES, TF_TYPES, GroundTruth, PoseError, PoseTrack, Sample,
                                              samples_from_message, stamp_ns, strip_frame)
-from inaf_batch.prefetch import prefetch
+from inaf_batch.io.prefetch import prefetch
 from inaf_batch.sources.mcap_heads import CloudHead, HeadError, chunk_messages, chunks_in_time_order, iter_heads, parse_cloud_head, read_chunk
 from inaf_batch.sources.pointcloud2 import CloudError, check, decode
 from inaf_batch.sources.tf_tree import NotConnected, TfChain, TfError, TfTree

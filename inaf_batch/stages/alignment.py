@@ -12,11 +12,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pyarrow as pa
 
-from inaf_batch.cache import CacheEntry
-from inaf_batch.dag import Stage, StageContext, register
-from inaf_batch.prefetch import prefetch
-from inaf_batch.schemas import load_schema
-from inaf_batch.stages.tables import fixed_column, optional_list_column, poses_column
+from inaf_batch.engine.cache import CacheEntry
+from inaf_batch.engine.dag import Stage, StageContext
+from inaf_batch.io.prefetch import prefetch
+from inaf_batch.engine.schemas import load_schema
+from inaf_batch.engine.tables import fixed_column, optional_list_column, poses_column
 
 if TYPE_CHECKING:  # the module imports torch: loaded only when the stage runs
     from inaf_batch.registration.alignment import IndexedCloud
@@ -123,14 +123,12 @@ def _table(frames: list[int], stamps: list[float], errors: np.ndarray, overlaps:
     )
 
 
-STAGE = register(
-    Stage(
-        name="alignment",
-        version=1,
-        inputs=("ingest", "icp_qe"),
-        config_type=AlignmentStageConfig,
-        schema="alignment",
-        compute=compute,
-        doc="correspondences and alignment losses of each scan pair at the ICP estimate (INAF's feedback)",
-    )
+STAGE = Stage(
+    name="alignment",
+    version=1,
+    inputs=("ingest", "icp_qe"),
+    config_type=AlignmentStageConfig,
+    schema="alignment",
+    compute=compute,
+    doc="correspondences and alignment losses of each scan pair at the ICP estimate (INAF's feedback)",
 )

@@ -9,10 +9,11 @@ from dataclasses import dataclass
 import numpy as np
 import pyarrow as pa
 
-from inaf_batch.dag import Stage, StageContext, register
+from inaf_batch.backend.edges import chosen_loops, quality_sigmas
+from inaf_batch.engine.dag import Stage, StageContext
 from inaf_batch.geometry import se3
-from inaf_batch.schemas import load_schema
-from inaf_batch.stages.tables import fixed_column, fixed_values, poses_column
+from inaf_batch.engine.schemas import load_schema
+from inaf_batch.engine.tables import fixed_column, fixed_values, poses_column
 
 
 @dataclass(frozen=True)
@@ -37,23 +38,6 @@ class BackendConfig:
             raise ValueError(f"odometry_noise must be fixed or quality, got {self.odometry_noise!r}")
 
 
-def quality_sigmas(registration: pa.Table, rotation: float, translation: float, clip: float = 3.0) -> np.ndarray:
-    """(N-1, 6) sigmas, rotation first: the fixed ones scaled per edge by sqrt(median(I) / I), where
-    I = smallest eigenvalue of the ICP normal matrix / inlier RMSE^2 is the edge's information in its
-    weakest direction; clipped to [1/clip, clip] times the fixed sigmas."""
-    eigenvalues = fixed_values(registration, "eigenvalues", 6)[1:, 0]
-    rmse = registration.column("inlier_rmse").to_numpy()[1:]
-    information = np.maximum(eigenvalues, 1e-9) / np.maximum(rmse, 1e-3) ** 2
-    scale = np.clip(np.sqrt(np.median(information) / information), 1.0 / clip, clip)
-    return scale[:, None] * np.array([rotation] * 3 + [translation] * 3)
-
-
-def chosen_loops(loops: pa.Table, threshold: float) -> list[int]:
-    """Rows of the loops table that become loop factors: verified and closer than ``threshold``."""
-    verdicts = zip(loops.column("distance").to_pylist(), loops.column("verified").to_pylist())
-    return [i for i, (distance, verified) in enumerate(verdicts) if verified and distance < threshold]
-
-
 def compute(ctx: StageContext) -> None:
     from inaf_batch.backend.pose_graph import LoopEdge, PoseGraphConfig, optimize
 
@@ -61,7 +45,7 @@ def compute(ctx: StageContext) -> None:
     trajectory = ctx.inputs["odometry"].read_table(columns=["frame", "stamp", "pose"])
     poses = poses_column(trajectory, "pose")
     loops = ctx.inputs["loops"].read_table()
-    chosen = chosen_loops(loops, c.loop_threshold)
+    chosen = chosen_loops(loops.column("distance").to_pylist(), loops.column("verified").to_pylist(), c.loop_threshold)
     relative = poses_column(loops, "relative") if loops.num_rows else np.zeros((0, 4, 4))
     queries, matches = loops.column("query").to_numpy(), loops.column("match").to_numpy()
     edges = [LoopEdge(int(queries[i]), int(matches[i]), relative[i]) for i in chosen]
@@ -71,7 +55,9 @@ def compute(ctx: StageContext) -> None:
     if c.odometry_noise == "quality":
         if "icp_qe" not in ctx.inputs:
             raise ValueError("odometry_noise = quality needs the icp_qe stage in the pipeline")
-        sigmas = quality_sigmas(ctx.inputs["icp_qe"].read_table(columns=["eigenvalues", "inlier_rmse"]), c.rotation_sigma, c.translation_sigma)
+        registration = ctx.inputs["icp_qe"].read_table(columns=["eigenvalues", "inlier_rmse"])
+        sigmas = quality_sigmas(fixed_values(registration, "eigenvalues", 6), registration.column("inlier_rmse").to_numpy(),
+                                c.rotation_sigma, c.translation_sigma)
     graph = optimize(poses, edges, config, odometry_sigmas=sigmas)
     optimised = graph.poses
     motions = se3.relative_poses(optimised)
@@ -88,15 +74,13 @@ def compute(ctx: StageContext) -> None:
     })
 
 
-STAGE = register(
-    Stage(
-        name="backend",
-        version=2,
-        inputs=("odometry", "loops"),
-        optional_inputs=("icp_qe",),
-        config_type=BackendConfig,
-        schema="trajectory",
-        compute=compute,
-        doc="gtsam pose graph over odometry and verified Scan Context loops",
-    )
+STAGE = Stage(
+    name="backend",
+    version=2,
+    inputs=("odometry", "loops"),
+    optional_inputs=("icp_qe",),
+    config_type=BackendConfig,
+    schema="trajectory",
+    compute=compute,
+    doc="gtsam pose graph over odometry and verified Scan Context loops",
 )

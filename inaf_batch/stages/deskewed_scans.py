@@ -8,9 +8,9 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 
-from inaf_batch.cache import CacheEntry
+from inaf_batch.engine.cache import CacheEntry
 from inaf_batch.registration.deskew import constant_velocity, deskew, sweep_motions
-from inaf_batch.stages.tables import iter_points
+from inaf_batch.engine.tables import iter_points
 
 
 def iter_deskewed_points(entry: CacheEntry, poses: np.ndarray, with_intensity: bool = False,

@@ -3,7 +3,6 @@ Its key holds the digest of the encoder's tensors, so new weights recompute it."
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -11,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from inaf_batch.cache import CacheEntry
-from inaf_batch.dag import Stage, StageContext, register
+from inaf_batch.engine.dag import Stage, StageContext
 from inaf_batch.errors import ConfigError
-from inaf_batch.schemas import load_schema
-from inaf_batch.stages.tables import optional_list_column
+from inaf_batch.engine.schemas import load_schema
+from inaf_batch.engine.readers import iter_images
+from inaf_batch.engine.tables import optional_list_column
 
 
 @dataclass(frozen=True)
@@ -48,18 +47,6 @@ def encoder_key(config: DlPeConfig) -> str:
     if model.encoder is None:
         raise ConfigError(f"weights '{config.weights}'", "this checkpoint has no DL-PE range-image encoder")
     return str(model.encoder_digest)
-
-
-def iter_images(entry: CacheEntry, shape: tuple[int, int, int]) -> Iterator[tuple[int, float, np.ndarray]]:
-    """(frame, stamp, (8, H, W) float16 image) per scan, a row group at a time."""
-    size = int(np.prod(shape))
-    for batch in entry.iter_batches(columns=["frame", "stamp", "image"], batch_size=16):
-        frames = batch.column("frame").to_numpy()
-        stamps = batch.column("stamp").to_numpy()
-        column = batch.column("image")
-        values = column.flatten().to_numpy(zero_copy_only=False).reshape(-1, size)
-        for row in range(batch.num_rows):
-            yield int(frames[row]), float(stamps[row]), values[row].reshape(shape)
 
 
 def check_images(model, meta: dict, weights: str) -> tuple[int, int, int]:  # noqa: ANN001
@@ -125,15 +112,13 @@ def compute(ctx: StageContext) -> None:
     ctx.output.meta.update({"encoder_digest": model.encoder_digest, "weights_sha256": model.sha256, "dim": model.config.dl_dim})
 
 
-STAGE = register(
-    Stage(
-        name="dl_pe",
-        version=1,
-        inputs=("range_image",),
-        config_type=DlPeConfig,
-        schema="dl_features",
-        compute=compute,
-        key_extra=encoder_key,
-        doc="theta_DL of every scan pair from the DL-PE range-image CNN",
-    )
+STAGE = Stage(
+    name="dl_pe",
+    version=1,
+    inputs=("range_image",),
+    config_type=DlPeConfig,
+    schema="dl_features",
+    compute=compute,
+    key_extra=encoder_key,
+    doc="theta_DL of every scan pair from the DL-PE range-image CNN",
 )

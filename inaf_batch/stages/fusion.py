@@ -6,24 +6,18 @@ digest, so new weights recompute it (and only it, and what follows)."""
 from __future__ import annotations
 
 import itertools
-from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow as pa
 
-from inaf_batch.cache import CacheEntry
-from inaf_batch.dag import Stage, StageContext, register
+from inaf_batch.engine.cache import CacheEntry
+from inaf_batch.engine.dag import Stage, StageContext
 from inaf_batch.errors import ConfigError
-from inaf_batch.schemas import load_schema
+from inaf_batch.engine.schemas import load_schema
 from inaf_batch.stages.dl_pe import load_model
-from inaf_batch.stages.tables import fixed_column, fixed_values, optional_list_column, poses_column
-
-if TYPE_CHECKING:  # the module imports torch: loaded only when the stage runs
-    from inaf_batch.registration.alignment import Correspondences
-
-FEEDBACK_BATCH = 32  # scans of correspondences read at once (about 0.8 MB)
+from inaf_batch.engine.readers import alignment_errors, dl_inputs, iter_feedback, registration_inputs
+from inaf_batch.engine.tables import fixed_column, optional_list_column
 
 
 @dataclass(frozen=True)
@@ -40,58 +34,6 @@ class FusionConfig:
 
 def weights_key(config: FusionConfig) -> str:
     return load_model(config.weights).sha256
-
-
-def registration_inputs(entry: CacheEntry) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """frames, stamps, ICP relative motions (N, 4, 4) and the ICP-QE feature vectors (N, 18)."""
-    from inaf_batch.nn.features import icp_features
-
-    table = entry.read_table()
-    features = icp_features(
-        fixed_values(table, "dual_quaternion", 8),
-        table.column("fitness").to_numpy(),
-        table.column("inlier_rmse").to_numpy(),
-        table.column("correspondences").to_numpy(),
-        fixed_values(table, "eigenvalues", 6),
-        table.column("iterations").to_numpy(),
-    )
-    return table.column("frame").to_numpy(), table.column("stamp").to_numpy(), poses_column(table, "relative"), features
-
-
-def dl_inputs(entry: CacheEntry, dim: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """frames, stamps and theta_DL (N, dim); the first scan's row (no previous scan) is zeros."""
-    table = entry.read_table()
-    theta = table.column("theta").combine_chunks()
-    values = np.zeros((table.num_rows, dim), dtype=np.float32)
-    valid = ~np.asarray(theta.is_null().to_numpy(zero_copy_only=False))
-    values[valid] = theta.drop_null().flatten().to_numpy().reshape(-1, dim)
-    return table.column("frame").to_numpy(), table.column("stamp").to_numpy(), values
-
-
-def alignment_errors(entry: CacheEntry, frames: np.ndarray) -> np.ndarray:
-    """The alignment errors (N, 3), refused when the alignment covers other frames than ``frames``."""
-    table = entry.read_table(columns=["frame", "errors"])  # small fixed columns: read whole
-    if not np.array_equal(table.column("frame").to_numpy(), frames):
-        raise ConfigError("pipeline", "alignment and icp_qe cover different frames")
-    return fixed_values(table, "errors", 3).astype(np.float32)
-
-
-def iter_feedback(entry: CacheEntry, batch_size: int = FEEDBACK_BATCH) -> Iterator[tuple[float, Correspondences | None]]:
-    """Per scan, (overlap, correspondences or None), read ``batch_size`` scans at a time: a drive's
-    correspondences (24 kB a scan, 48 kB as float64) never sit in memory together."""
-    from inaf_batch.registration.alignment import Correspondences
-
-    for batch in entry.iter_batches(columns=["overlap", "pairs"], batch_size=batch_size):
-        pairs = batch.column("pairs")
-        # .offsets point into .values (the whole child array, for a sliced batch too); no Python lists: 6,000 floats a scan
-        offsets, values = pairs.offsets.to_numpy(), pairs.values.to_numpy(zero_copy_only=False)
-        present = ~np.asarray(pairs.is_null().to_numpy(zero_copy_only=False))
-        for row, overlap in enumerate(batch.column("overlap").to_numpy()):
-            c = None
-            if present[row]:
-                rows = values[offsets[row] : offsets[row + 1]].astype(np.float64).reshape(-1, 12)
-                c = Correspondences(rows[:, 0:3], rows[:, 3:6], rows[:, 6:9], rows[:, 9:12], float(overlap))
-            yield float(overlap), c
 
 
 def _adapt_config(config: FusionConfig):  # noqa: ANN202
@@ -171,16 +113,14 @@ def _table(frames: np.ndarray, stamps: np.ndarray, prediction, relative: np.ndar
     )
 
 
-STAGE = register(
-    Stage(
-        name="fusion",
-        version=1,
-        inputs=(),
-        optional_inputs=("icp_qe", "dl_pe", "alignment"),
-        config_type=FusionConfig,
-        schema="fusion",
-        compute=compute,
-        key_extra=weights_key,
-        doc="learned odometry: branch encoders, fusion and the LSTM head's correction",
-    )
+STAGE = Stage(
+    name="fusion",
+    version=1,
+    inputs=(),
+    optional_inputs=("icp_qe", "dl_pe", "alignment"),
+    config_type=FusionConfig,
+    schema="fusion",
+    compute=compute,
+    key_extra=weights_key,
+    doc="learned odometry: branch encoders, fusion and the LSTM head's correction",
 )

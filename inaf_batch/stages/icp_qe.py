@@ -6,13 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pyarrow as pa
 
-from inaf_batch.dag import Stage, StageContext, register
+from inaf_batch.engine.dag import Stage, StageContext
 from inaf_batch.geometry import dual_quaternion
 from inaf_batch.registration.deskew import DeskewingOdometry
 from inaf_batch.registration.icp import FrameRegistration, IcpConfig
-from inaf_batch.schemas import load_schema
-from inaf_batch.prefetch import prefetch
-from inaf_batch.stages.tables import fixed_column, iter_points
+from inaf_batch.engine.schemas import load_schema
+from inaf_batch.io.prefetch import prefetch
+from inaf_batch.engine.tables import fixed_column, iter_points
 
 
 def _table(frames: list[int], stamps: list[float], results: list[FrameRegistration]) -> pa.Table:
@@ -45,14 +45,12 @@ def compute(ctx: StageContext) -> None:
     ctx.output.write_table(_table(frames, stamps, results))
 
 
-STAGE = register(
-    Stage(
-        name="icp_qe",
-        version=3,
-        inputs=("ingest",),
-        config_type=IcpConfig,
-        schema="registration",
-        compute=compute,
-        doc="point-to-plane ICP against a local map, with quality features",
-    )
+STAGE = Stage(
+    name="icp_qe",
+    version=3,
+    inputs=("ingest",),
+    config_type=IcpConfig,
+    schema="registration",
+    compute=compute,
+    doc="point-to-plane ICP against a local map, with quality features",
 )

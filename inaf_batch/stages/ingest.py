@@ -8,12 +8,12 @@ from dataclasses import dataclass
 import numpy as np
 import pyarrow as pa
 
-from inaf_batch.dag import Stage, StageContext, register
+from inaf_batch.engine.dag import Stage, StageContext
 from inaf_batch.geometry.elevation import raise_elevation
-from inaf_batch.schemas import load_schema
+from inaf_batch.engine.schemas import load_schema
 from inaf_batch.sources.base import Scan
-from inaf_batch.prefetch import prefetch
-from inaf_batch.stages.tables import fixed_column, list_column
+from inaf_batch.io.prefetch import prefetch
+from inaf_batch.engine.tables import fixed_column, list_column
 
 
 @dataclass(frozen=True)
@@ -103,21 +103,19 @@ def compute(ctx: StageContext) -> None:
             "sensor_to_gt": np.asarray(source.sensor_to_gt, dtype=np.float64).reshape(-1).tolist(),
             "points": points,
             # ROS sources drop NaN points while decoding (organised clouds): count those too
-            "dropped_nonfinite": dropped + int(getattr(source, "dropped_nonfinite", 0)),
+            "dropped_nonfinite": dropped + source.dropped_nonfinite,
         }
     )
 
 
-STAGE = register(
-    Stage(
-        name="ingest",
-        version=1,
-        inputs=(),
-        config_type=IngestConfig,
-        schema="scans",
-        compute=compute,
-        reads_source=True,
-        streams=True,
-        doc="scans of the source into the cache, in row groups",
-    )
+STAGE = Stage(
+    name="ingest",
+    version=1,
+    inputs=(),
+    config_type=IngestConfig,
+    schema="scans",
+    compute=compute,
+    reads_source=True,
+    streams=True,
+    doc="scans of the source into the cache, in row groups",
 )

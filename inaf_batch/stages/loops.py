@@ -13,11 +13,12 @@ from dataclasses import dataclass
 import numpy as np
 import pyarrow as pa
 
-from inaf_batch.dag import Stage, StageContext, register
-from inaf_batch.prefetch import prefetch
-from inaf_batch.schemas import load_schema
+from inaf_batch.backend.edges import DriftGate
+from inaf_batch.engine.dag import Stage, StageContext
+from inaf_batch.io.prefetch import prefetch
+from inaf_batch.engine.schemas import load_schema
 from inaf_batch.stages.deskewed_scans import iter_deskewed_points
-from inaf_batch.stages.tables import fixed_column, poses_column
+from inaf_batch.engine.tables import fixed_column, poses_column
 
 
 @dataclass(frozen=True)
@@ -86,6 +87,7 @@ def _candidates(ctx: StageContext, database, check, odometry: np.ndarray, travel
     from inaf_batch.registration.voxel_map import voxel_down_sample
 
     c: LoopsConfig = ctx.config
+    gate = DriftGate(c.max_disagreement, c.drift_share, c.max_separation)
     scans = ctx.inputs["ingest"]
     rows: list[dict] = []
     for index, (_, _, points, _) in enumerate(ctx.progress(prefetch(iter_deskewed_points(scans, odometry), depth=2), scans.rows, "loops")):
@@ -96,9 +98,10 @@ def _candidates(ctx: StageContext, database, check, odometry: np.ndarray, travel
         row = {"query": index, "match": int(candidate.match), "distance": float(candidate.distance), "yaw": float(candidate.yaw),
                "fitness": None, "rmse": None, "verified": False, "reason": f"distance over {c.verify_below}", "relative": None}
         guess = np.linalg.inv(odometry[candidate.match]) @ odometry[index]
-        allowed = c.max_disagreement + c.drift_share * (travelled[index] - travelled[candidate.match])
+        between = travelled[index] - travelled[candidate.match]
+        allowed = gate.allowed(between)
         apart = float(np.linalg.norm(guess[:3, 3]))
-        if candidate.distance < c.verify_below and apart > allowed + c.max_separation:
+        if candidate.distance < c.verify_below and gate.too_far_to_verify(apart, between):
             # a place look-alike the odometry cannot have drifted onto: not worth an ICP (on simulated
             # KITTI 06 this skips 556 of 637 verifications and loses no loop)
             row["reason"] = f"odometry puts them {apart:.0f} m apart (allowed {allowed + c.max_separation:.0f} m)"
@@ -132,14 +135,12 @@ def _table(rows: list[dict]) -> pa.Table:
     )
 
 
-STAGE = register(
-    Stage(
-        name="loops",
-        version=5,
-        inputs=("ingest", "odometry"),
-        config_type=LoopsConfig,
-        schema="loops",
-        compute=compute,
-        doc="Scan Context loop candidates, verified by ICP seeded with their yaw",
-    )
+STAGE = Stage(
+    name="loops",
+    version=5,
+    inputs=("ingest", "odometry"),
+    config_type=LoopsConfig,
+    schema="loops",
+    compute=compute,
+    doc="Scan Context loop candidates, verified by ICP seeded with their yaw",
 )

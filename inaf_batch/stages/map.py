@@ -8,10 +8,10 @@ from dataclasses import dataclass
 
 import pyarrow as pa
 
-from inaf_batch.dag import Stage, StageContext, register
-from inaf_batch.prefetch import prefetch
-from inaf_batch.schemas import load_schema
-from inaf_batch.stages.tables import iter_points, poses_column
+from inaf_batch.engine.dag import Stage, StageContext
+from inaf_batch.io.prefetch import prefetch
+from inaf_batch.engine.schemas import load_schema
+from inaf_batch.engine.tables import iter_points, poses_column
 
 
 @dataclass(frozen=True)
@@ -24,7 +24,7 @@ class MapConfig:
 
 
 def compute(ctx: StageContext) -> None:
-    from inaf_batch.mapping import VoxelMap
+    from inaf_batch.backend.global_map import VoxelMap
 
     trajectory = ctx.inputs.get("backend", ctx.inputs["odometry"])
     poses = poses_column(trajectory.read_table(columns=["pose"]), "pose")
@@ -38,15 +38,13 @@ def compute(ctx: StageContext) -> None:
     ctx.output.meta.update({"points": int(len(cloud)), "voxel": ctx.config.voxel, "from": "backend" if "backend" in ctx.inputs else "odometry"})
 
 
-STAGE = register(
-    Stage(
-        name="map",
-        version=2,
-        inputs=("map_scans", "odometry"),
-        optional_inputs=("backend",),
-        config_type=MapConfig,
-        schema="map",
-        compute=compute,
-        doc="voxelised global map from the final trajectory",
-    )
+STAGE = Stage(
+    name="map",
+    version=2,
+    inputs=("map_scans", "odometry"),
+    optional_inputs=("backend",),
+    config_type=MapConfig,
+    schema="map",
+    compute=compute,
+    doc="voxelised global map from the final trajectory",
 )

@@ -8,12 +8,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from inaf_batch.dag import Stage, StageContext, register
-from inaf_batch.prefetch import prefetch
+from inaf_batch.engine.dag import Stage, StageContext
+from inaf_batch.io.prefetch import prefetch
 from inaf_batch.sources.base import Scan
 from inaf_batch.stages.ingest import scans_batch
 from inaf_batch.stages.deskewed_scans import iter_deskewed_points
-from inaf_batch.stages.tables import poses_column
+from inaf_batch.engine.tables import poses_column
 
 
 @dataclass(frozen=True)
@@ -61,14 +61,12 @@ def compute(ctx: StageContext) -> None:
     ctx.output.meta.update({"points": kept, "of": int(scans.meta.get("points", 0))})
 
 
-STAGE = register(
-    Stage(
-        name="map_scans",
-        version=3,
-        inputs=("ingest", "odometry"),
-        config_type=MapScansConfig,
-        schema="scans",
-        compute=compute,
-        doc="scans thinned for the map, pose-free so a backend re-run reuses them",
-    )
+STAGE = Stage(
+    name="map_scans",
+    version=3,
+    inputs=("ingest", "odometry"),
+    config_type=MapScansConfig,
+    schema="scans",
+    compute=compute,
+    doc="scans thinned for the map, pose-free so a backend re-run reuses them",
 )

@@ -9,12 +9,13 @@ from dataclasses import dataclass
 import numpy as np
 import pyarrow as pa
 
-from inaf_batch.dag import Stage, StageContext, register
+from inaf_batch.engine.dag import Stage, StageContext
 from inaf_batch.evaluation import ate_rpe
 from inaf_batch.evaluation.report import compute_metrics
 from inaf_batch.geometry.frames import sensor_to_reference
-from inaf_batch.schemas import load_schema
-from inaf_batch.stages.tables import poses_column
+from inaf_batch.engine.schemas import load_schema
+from inaf_batch.engine.readers import ground_truth
+from inaf_batch.engine.tables import poses_column
 
 
 @dataclass(frozen=True)
@@ -24,16 +25,6 @@ class MetricsConfig:
     def __post_init__(self) -> None:
         if self.rpe_delta < 1:
             raise ValueError("rpe_delta must be at least 1")
-
-
-def ground_truth(scans_entry) -> tuple[np.ndarray, np.ndarray] | None:
-    """(frames, gt poses) from the scans table, reading no points; None without ground truth."""
-    table = scans_entry.read_table(columns=["frame", "gt_pose"])
-    if table.column("gt_pose").null_count == table.num_rows:
-        return None
-    if table.column("gt_pose").null_count:
-        raise ValueError("ground truth covers only some scans")
-    return table.column("frame").to_numpy(), poses_column(table, "gt_pose")
 
 
 def per_frame_errors(gt: np.ndarray, est: np.ndarray, delta: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -82,15 +73,13 @@ def compute(ctx: StageContext) -> None:
     ctx.output.meta["metrics"] = metrics
 
 
-STAGE = register(
-    Stage(
-        name="metrics",
-        version=1,
-        inputs=("ingest", "odometry"),
-        optional_inputs=("backend",),
-        config_type=MetricsConfig,
-        schema="frame_errors",
-        compute=compute,
-        doc="KITTI t_err / r_err, ATE and RPE against the ground truth",
-    )
+STAGE = Stage(
+    name="metrics",
+    version=1,
+    inputs=("ingest", "odometry"),
+    optional_inputs=("backend",),
+    config_type=MetricsConfig,
+    schema="frame_errors",
+    compute=compute,
+    doc="KITTI t_err / r_err, ATE and RPE against the ground truth",
 )

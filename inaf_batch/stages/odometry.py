@@ -8,11 +8,11 @@ from dataclasses import dataclass
 
 import pyarrow as pa
 
-from inaf_batch.dag import Stage, StageContext, register
+from inaf_batch.engine.dag import Stage, StageContext
 from inaf_batch.errors import ConfigError
 from inaf_batch.geometry import se3
-from inaf_batch.schemas import load_schema
-from inaf_batch.stages.tables import fixed_column, poses_column
+from inaf_batch.engine.schemas import load_schema
+from inaf_batch.engine.tables import fixed_column, poses_column
 
 HEADS = ("icp", "learned")
 _SOURCE = {"icp": "icp_qe", "learned": "fusion"}
@@ -47,15 +47,13 @@ def compute(ctx: StageContext) -> None:
     )
 
 
-STAGE = register(
-    Stage(
-        name="odometry",
-        version=1,
-        inputs=(),
-        optional_inputs=("icp_qe", "fusion"),
-        config_type=OdometryConfig,
-        schema="trajectory",
-        compute=compute,
-        doc="integrates the relative motions into poses",
-    )
+STAGE = Stage(
+    name="odometry",
+    version=1,
+    inputs=(),
+    optional_inputs=("icp_qe", "fusion"),
+    config_type=OdometryConfig,
+    schema="trajectory",
+    compute=compute,
+    doc="integrates the relative motions into poses",
 )

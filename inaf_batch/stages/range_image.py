@@ -9,11 +9,11 @@ from collections.abc import Iterator
 import numpy as np
 import pyarrow as pa
 
-from inaf_batch.cache import CacheEntry
-from inaf_batch.dag import Stage, StageContext, register
+from inaf_batch.engine.cache import CacheEntry
+from inaf_batch.engine.dag import Stage, StageContext
 from inaf_batch.geometry.range_image import CHANNELS, RangeImageConfig, project_columns
-from inaf_batch.prefetch import prefetch
-from inaf_batch.schemas import load_schema
+from inaf_batch.io.prefetch import prefetch
+from inaf_batch.engine.schemas import load_schema
 
 ROW_GROUP = 16
 COLUMNS = ("x", "y", "z", "intensity")
@@ -67,15 +67,13 @@ def compute(ctx: StageContext) -> None:
         writer.write(_table(frames, stamps, images[: len(frames)]))
 
 
-STAGE = register(
-    Stage(
-        name="range_image",
-        version=1,
-        inputs=("ingest",),
-        config_type=RangeImageConfig,
-        schema="range_images",
-        compute=compute,
-        streams=True,
-        doc="cylindrical range images (x, y, z, intensity, normal, range) of every scan",
-    )
+STAGE = Stage(
+    name="range_image",
+    version=1,
+    inputs=("ingest",),
+    config_type=RangeImageConfig,
+    schema="range_images",
+    compute=compute,
+    streams=True,
+    doc="cylindrical range images (x, y, z, intensity, normal, range) of every scan",
 )

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from inaf_batch import dag
+from inaf_batch.engine import dag
 from inaf_batch.errors import ConfigError, InputError
 from inaf_batch.geometry import se3
 from inaf_batch.geometry.range_image import RangeImageConfig, stack_pair
@@ -114,9 +114,8 @@ def load_drive(root: Path, sequence: str, cache_dir: Path | None, with_images: b
                progress: dag.ProgressFn = dag.no_progress, with_errors: bool = False) -> Drive:
     """A drive's features through the stage cache (computed once, then read back)."""
     from inaf_batch.api import plan_run
-    from inaf_batch.stages.dl_pe import iter_images
-    from inaf_batch.stages.fusion import registration_inputs
-    from inaf_batch.stages.tables import poses_column
+    from inaf_batch.engine.readers import iter_images, registration_inputs
+    from inaf_batch.engine.tables import poses_column
 
     planned, source, store, _ = plan_run(root, sequence=sequence, pipeline="features", cache_dir=cache_dir, frames=frames)
     until = "alignment" if with_errors else "range_image" if with_images else "icp_qe"  # the features pipeline's order
@@ -133,7 +132,7 @@ def load_drive(root: Path, sequence: str, cache_dir: Path | None, with_images: b
         images = np.stack([image for _, _, image in iter_images(entries["range_image"], shape)])
     errors = None
     if with_errors:
-        from inaf_batch.stages.tables import fixed_values
+        from inaf_batch.engine.tables import fixed_values
 
         errors = np.array(fixed_values(entries["alignment"].read_table(columns=["errors"]), "errors", 3), dtype=np.float32)
     return Drive(sequence, np.array(features), np.array(relative), target, images, errors)
@@ -141,7 +140,7 @@ def load_drive(root: Path, sequence: str, cache_dir: Path | None, with_images: b
 
 def range_image_settings() -> RangeImageConfig:
     """The range images the features pipeline makes (what a DL-PE model is trained on)."""
-    from inaf_batch.config import build_section, load_pipeline
+    from inaf_batch.engine.config import build_section, load_pipeline
 
     pipeline = load_pipeline("features")
     return build_section("range_image", RangeImageConfig, pipeline.sections.get("range_image", {}), {})

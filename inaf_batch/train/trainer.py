@@ -23,13 +23,11 @@ import contextlib
 import dataclasses
 import json
 import math
-import os
 import pickle
 import random
 import sys
-import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,6 +37,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Subset
 
 from inaf_batch.errors import ConfigError, InafError
+from inaf_batch.io.atomic import atomic_path
 
 SPLIT_FILE = "split.json"
 LAST_FILE = "last.pt"
@@ -217,32 +216,13 @@ def _given_split(path: Path, n: int, given: tuple[np.ndarray, np.ndarray]) -> tu
 # atomic writes
 
 
-@contextlib.contextmanager
-def _atomic_path(path: Path, suffix: str | None = None) -> Iterator[Path]:
-    """A temporary path next to ``path``; moved onto ``path`` when the block ends without error."""
-    suffix = path.suffix if suffix is None else suffix
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.stem}-", suffix=suffix, dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
-        yield tmp
-        if not tmp.exists():
-            raise TrainingError(f"{path}: nothing was written to the temporary file {tmp}")
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
-
-
 def _atomic_write_text(path: Path, text: str) -> None:
-    with _atomic_path(path, ".tmp") as tmp:
+    with atomic_path(path, durable=True) as tmp:
         tmp.write_text(text)
 
 
 def _atomic_torch_save(obj: Any, path: Path) -> None:
-    with _atomic_path(path, ".tmp") as tmp:
+    with atomic_path(path, durable=True) as tmp:
         torch.save(obj, tmp)
 
 
@@ -559,11 +539,10 @@ def _load_last(path: Path, config: TrainConfig, train_idx: np.ndarray, val_idx: 
 
 
 def _save_best_model(model: torch.nn.Module, best_path: Path, save_best: Callable[[Path], None] | None) -> None:
-    with _atomic_path(best_path) as tmp:
+    with atomic_path(best_path, durable=True) as tmp:  # an absent file after save_best is an error
         if save_best is None:
             torch.save(model.state_dict(), tmp)
         else:
-            tmp.unlink()  # the caller creates the file; an absent file after the call is an error
             save_best(tmp)
 
 
@@ -623,5 +602,5 @@ def _write_curve(path: Path, history: list[dict[str, Any]], best_epoch: int, des
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    with _atomic_path(path, ".png") as tmp:
+    with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")

@@ -114,7 +114,7 @@ def ros2_mcap(name: str, messages: list[tuple[str, str, dict]]) -> Path:
     """(topic, type, message) in order, 0.1 s apart, through mcap_ros2's writer."""
     from mcap_ros2.writer import Writer
 
-    from inaf_batch.sim.writers import ros2_msgdef
+    from inaf_batch.io.ros_logs import ros2_msgdef
 
     path = HERE / "logs" / name
     with open(path, "wb") as stream:
@@ -144,7 +144,7 @@ def ros1_bag(name: str, messages: list[tuple[str, str, dict]]) -> None:
     """A ROS 1 bag through rosbags' writer; messages as for ``ros2_mcap`` (a cloud's fields as dicts)."""
     from rosbags.rosbag1 import Writer
 
-    from inaf_batch.sim.writers import ros1_typestore
+    from inaf_batch.io.ros_logs import ros1_typestore
 
     store = ros1_typestore()
     t = store.types
@@ -216,7 +216,7 @@ def make_logs() -> None:
     ros2_mcap("gt_shorter_than_scans.mcap", [("/points", PC2, good_cloud(t0 + 0.1 * k)) for k in range(3)]
               + [("/odom", "nav_msgs/msg/Odometry", odometry(t0 + 0.1 + 0.05 * k, 0.1 * k)) for k in range(3)])
 
-    from inaf_batch.sim.writers import ros2_msgdef
+    from inaf_batch.io.ros_logs import ros2_msgdef
 
     def garbage_payload(writer) -> None:
         schema = writer.register_schema(PC2, "ros2msg", ros2_msgdef(PC2).encode())

@@ -48,7 +48,7 @@ import pyarrow.parquet as pq
 
 from inaf_batch import __version__
 from inaf_batch.errors import CacheError
-from inaf_batch.schemas import TableSchema, check, load_schema
+from inaf_batch.engine.schemas import TableSchema, check, load_schema
 
 MANIFEST = "manifest.json"
 VERIFIED = ".verified.json"  # each file's size, mtime, ctime and inode when its checksum last matched

@@ -1,7 +1,12 @@
 """A global point map built scan by scan: one point per voxel (the first seen), so memory grows
 with the mapped volume, not with the number of scans. New voxels are merged into the map every
 ``merge_every`` scans, so the sorted set of occupied voxels is rebuilt dozens of times a drive,
-not once a scan."""
+not once a scan.
+
+It is not ICP's local map (``registration.voxel_map.VoxelHashMap``), though both keep points by
+voxel: that one holds several points a voxel with their normals and a KD-tree for
+correspondences, and forgets what lies behind the car; this one keeps one point a voxel of the
+whole drive and answers no queries, so it needs neither."""
 
 from __future__ import annotations
 

@@ -22,20 +22,24 @@ import contextlib
 import hashlib
 import io
 import json
-import os
 import tokenize
 from functools import lru_cache
 from pathlib import Path
 from typing import Callable, Iterator
 
-PACKAGE = "inaf_batch"
-PACKAGE_DIR = Path(__file__).resolve().parent
+from inaf_batch.io import atomic
 
-# The engine: what plans, keys, stores and streams entries, the error types, and the package
-# that registers every stage (importing one stage must not tie it to all the others).
+PACKAGE = "inaf_batch"
+PACKAGE_DIR = Path(__file__).resolve().parents[1]
+
+# Left out of every stage's code digest: the engine's plumbing (what plans, keys, stores and
+# streams entries), the read-ahead, the error types, and the modules that hold the stage registry
+# or drive a run (importing one stage must not tie it to all the others). They move data rather
+# than compute it. The engine's table readers are not among them: what they read goes into entries.
 ENGINE_MODULES = frozenset(
     f"{PACKAGE}.{name}"
-    for name in ("dag", "cache", "config", "schemas", "streaming_handoff", "prefetch", "errors", "code_digest", "api", "cli", "stages")
+    for name in ("engine", "engine.dag", "engine.cache", "engine.config", "engine.schemas", "engine.streaming_handoff",
+                 "engine.code_digest", "io.prefetch", "errors", "api", "cli", "stages")
 )
 
 
@@ -96,13 +100,9 @@ def remembered_in(memo_file: Path) -> Iterator[None]:
     finally:
         if _MEMO_CHANGED:
             _MEMO_CHANGED = False
-            tmp = Path(f"{memo_file}.{os.getpid()}.tmp")
             with contextlib.suppress(OSError):
-                tmp.parent.mkdir(parents=True, exist_ok=True)
-                tmp.write_text(json.dumps(_MEMO, sort_keys=True))
-                os.replace(tmp, memo_file)
-            with contextlib.suppress(OSError):
-                tmp.unlink()
+                Path(memo_file).parent.mkdir(parents=True, exist_ok=True)
+                atomic.write_text(memo_file, json.dumps(_MEMO, sort_keys=True))
 
 
 @lru_cache(maxsize=None)

@@ -1,4 +1,5 @@
-"""Arrow <-> numpy conversions shared by the stage modules (poses as 16 float64, point lists)."""
+"""Arrow <-> numpy conversions of the cached tables (poses as 16 float64, point lists), for the
+stages that write them and for whatever reads them back."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ from collections.abc import Iterator, Sequence
 import numpy as np
 import pyarrow as pa
 
-from inaf_batch.cache import CacheEntry
+from inaf_batch.engine.cache import CacheEntry
 
 
 def list_column(arrays: Sequence[np.ndarray], value_type: pa.DataType) -> pa.ListArray:

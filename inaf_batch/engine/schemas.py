@@ -13,7 +13,7 @@ import pyarrow as pa
 
 from inaf_batch.errors import SchemaError
 
-SCHEMAS_DIR = Path(__file__).resolve().parent / "schemas"  # package data; ./schemas links here
+SCHEMAS_DIR = Path(__file__).resolve().parents[1] / "schemas"  # package data; ./schemas links here
 
 _SCALARS: dict[str, pa.DataType] = {
     "bool": pa.bool_(),

@@ -1,32 +1,19 @@
-"""Write a drive (simulated or any other) in the formats users feed the product.
+"""A drive written as a ROS log, and a run's result as an MCAP for Foxglove.
 
-- ``write_kitti``: a KITTI odometry folder (``sequences/NN/{velodyne/*.bin, calib.txt,
-  times.txt}`` and ``poses/NN.txt``, ground truth in the left-camera frame through ``Tr``), and
-  where asked per-point labels as SemanticKITTI writes them (``labels/*.label``);
 - ``write_mcap``: a bare ROS 2 MCAP file (CDR), through ``mcap_ros2``;
 - ``write_bag1``: a ROS 1 ``.bag``, through ``rosbags.rosbag1``;
 - ``write_bag2``: a ROS 2 bag folder (sqlite3 or mcap storage), through ``rosbags.rosbag2``.
 
-The ROS outputs carry three topics: the scans as ``sensor_msgs/PointCloud2`` (layout from
+The logs carry three topics: the scans as ``sensor_msgs/PointCloud2`` (layout from
 ``inaf_batch.sources.pointcloud2.LAYOUTS``) on ``lidar_topic`` in ``frame_id``, and the ground
 truth LiDAR pose (world <- lidar) as ``geometry_msgs/PoseStamped`` (frame ``world_frame``) on
 ``pose_topic`` and as ``tf2_msgs/TFMessage`` (``world_frame`` -> ``frame_id``) on ``tf_topic``;
-every message is stamped (header, log time and publish time) with the scan's stamp.
-
-A drive is any iterable of objects with the attributes of ``DriveScan`` (the simulator's
-``SimScan`` has them): it is consumed one scan at a time and never held whole. Each output is
-written under a temporary name beside its destination and renamed into place at the end, so a
-failed or interrupted write leaves nothing half-written under the final name.
-"""
+every message is stamped (header, log time and publish time) with the scan's stamp. Each is
+written under a temporary name beside its destination and renamed into place at the end."""
 
 from __future__ import annotations
 
-import os
-import re
-import shutil
-import tempfile
-from collections.abc import Callable, Iterable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, Protocol
@@ -34,253 +21,9 @@ from typing import Any, Literal, Protocol
 import numpy as np
 
 from inaf_batch.geometry.dual_quaternion import quaternion_from_matrix
+from inaf_batch.io.atomic import staged_output
+from inaf_batch.io.drive import PoseCoverage, ScanLike, WriteSummary, checked_points, checked_pose, checked_stamp
 from inaf_batch.sources.pointcloud2 import EncodedCloud, Layout, encode, get_layout
-
-# --- The drive ----------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class DriveScan:
-    frame: int
-    stamp: float  # s
-    points: np.ndarray  # (N, 4) float32 x, y, z, intensity in the LiDAR frame
-    point_time: np.ndarray | None = None  # (N,) float32 s relative to stamp
-    ring: np.ndarray | None = None  # (N,) uint16
-    pose: np.ndarray | None = None  # (4, 4) float64 ground-truth LiDAR pose (world <- lidar)
-
-
-class ScanLike(Protocol):
-    """What the writers read from a scan (``DriveScan``, the simulator's ``SimScan``, ...)."""
-
-    @property
-    def frame(self) -> int: ...
-
-    @property
-    def stamp(self) -> float: ...
-
-    @property
-    def points(self) -> np.ndarray: ...
-
-    @property
-    def point_time(self) -> np.ndarray | None: ...
-
-    @property
-    def ring(self) -> np.ndarray | None: ...
-
-    @property
-    def pose(self) -> np.ndarray | None: ...
-
-
-@dataclass(frozen=True)
-class WriteSummary:
-    path: Path  # the sequence folder for KITTI, else the file or bag folder
-    format: str
-    scans: int
-    poses: int  # scans that had a ground-truth pose
-
-
-def _points(scan: ScanLike, index: int) -> np.ndarray:
-    pts = np.asarray(scan.points)
-    if pts.ndim != 2 or pts.shape[1] != 4:
-        raise ValueError(f"scan {index} (frame {scan.frame}): points must be (N, 4), got shape {pts.shape}")
-    return pts
-
-
-def _pose(scan: ScanLike, index: int) -> np.ndarray | None:
-    if scan.pose is None:
-        return None
-    T = np.asarray(scan.pose, dtype=np.float64)
-    where = f"scan {index} (frame {scan.frame})"
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise ValueError(f"{where}: pose must be a finite 4x4 matrix, got shape {T.shape}")
-    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-12):
-        raise ValueError(f"{where}: pose's last row is not [0, 0, 0, 1]")
-    R = T[:3, :3]
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-4 or np.linalg.det(R) < 0:
-        raise ValueError(f"{where}: pose's rotation is not a rotation")
-    return T
-
-
-def _stamp(scan: ScanLike, index: int) -> float:
-    stamp = float(scan.stamp)
-    if not np.isfinite(stamp):
-        raise ValueError(f"scan {index} (frame {scan.frame}): stamp is not finite")
-    return stamp
-
-
-class _PoseCoverage:
-    """Ground truth is all or nothing: every scan has a pose, or none has."""
-
-    def __init__(self) -> None:
-        self.first: bool | None = None
-        self.count = 0
-
-    def check(self, pose: np.ndarray | None, index: int) -> None:
-        has = pose is not None
-        if self.first is None:
-            self.first = has
-        elif has != self.first:
-            raise ValueError(f"scan {index} {'has' if has else 'has no'} pose but scan 0 {'has' if self.first else 'has none'}: "
-                             "ground truth must cover every scan or none")
-        self.count += has
-
-
-# --- Staged (atomic) outputs --------------------------------------------------------------------
-
-
-def _remove(path: Path) -> None:
-    if path.is_dir() and not path.is_symlink():
-        shutil.rmtree(path)
-    elif path.exists() or path.is_symlink():
-        path.unlink()
-
-
-@contextmanager
-def _staging(parent: Path, name: str) -> Iterator[Path]:
-    """A fresh temporary folder in ``parent`` (same filesystem, so renames out of it are atomic),
-    removed with whatever is left in it."""
-    parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".partial", dir=parent))
-    try:
-        yield tmp
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-
-
-def _commit(staged: Path, final: Path, overwrite: bool, trash: Path) -> None:
-    """Move ``staged`` to ``final``; an existing ``final`` is replaced only with ``overwrite``
-    (a file atomically; a folder is first moved into ``trash``, removed with the staging)."""
-    if final.exists() or final.is_symlink():
-        if not overwrite:
-            raise FileExistsError(f"{final} exists (pass overwrite=True to replace it)")
-        if final.is_dir() and not final.is_symlink():
-            os.replace(final, trash / f"old-{final.name}")
-    os.replace(staged, final)
-
-
-@contextmanager
-def _staged_output(final: Path | str, overwrite: bool) -> Iterator[Path]:
-    """Yields a path to write instead of ``final`` (file or folder, not yet existing, with the same
-    name); renames it to ``final`` if the block succeeds."""
-    final = Path(final)
-    if (final.exists() or final.is_symlink()) and not overwrite:
-        raise FileExistsError(f"{final} exists (pass overwrite=True to replace it)")
-    with _staging(final.parent, final.name) as tmp:
-        staged = tmp / final.name
-        yield staged
-        _commit(staged, final, overwrite, tmp)
-
-
-# --- KITTI --------------------------------------------------------------------------------------
-
-# The projection matrices of KITTI odometry sequence 00 (calib.txt), written as they are there.
-KITTI_00_P = {
-    "P0": "7.188560000000e+02 0.000000000000e+00 6.071928000000e+02 0.000000000000e+00 0.000000000000e+00 7.188560000000e+02 1.852157000000e+02 0.000000000000e+00 0.000000000000e+00 0.000000000000e+00 1.000000000000e+00 0.000000000000e+00",
-    "P1": "7.188560000000e+02 0.000000000000e+00 6.071928000000e+02 -3.861448000000e+02 0.000000000000e+00 7.188560000000e+02 1.852157000000e+02 0.000000000000e+00 0.000000000000e+00 0.000000000000e+00 1.000000000000e+00 0.000000000000e+00",
-    "P2": "7.188560000000e+02 0.000000000000e+00 6.071928000000e+02 4.538225000000e+01 0.000000000000e+00 7.188560000000e+02 1.852157000000e+02 -1.130887000000e-01 0.000000000000e+00 0.000000000000e+00 1.000000000000e+00 3.779761000000e-03",
-    "P3": "7.188560000000e+02 0.000000000000e+00 6.071928000000e+02 -3.372877000000e+02 0.000000000000e+00 7.188560000000e+02 1.852157000000e+02 2.369057000000e+00 0.000000000000e+00 0.000000000000e+00 1.000000000000e+00 4.915215000000e-03",
-}
-
-_SEQUENCE_NAME = re.compile(r"^[A-Za-z0-9_-]+$")
-
-
-def _tr_matrix(tr_velo_to_cam: Any) -> np.ndarray:
-    tr = np.asarray(tr_velo_to_cam, dtype=np.float64)
-    if tr.shape == (3, 4):
-        tr = np.vstack([tr, [0.0, 0.0, 0.0, 1.0]])
-    if tr.shape != (4, 4) or not np.all(np.isfinite(tr)):
-        raise ValueError(f"tr_velo_to_cam must be a finite 3x4 or 4x4 matrix, got shape {tr.shape}")
-    if not np.allclose(tr[3], [0.0, 0.0, 0.0, 1.0]) or abs(np.linalg.det(tr[:3, :3]) - 1.0) > 1e-3:
-        raise ValueError("tr_velo_to_cam is not a rigid transform")
-    return tr
-
-
-def _kitti_time(stamp: float) -> str:
-    """``%e`` like KITTI's times.txt, unless that loses more than a nanosecond (long or absolute
-    stamps): then enough digits to give the stamp back."""
-    text = f"{stamp:e}"
-    if abs(float(text) - stamp) <= 1e-9:
-        return text
-    return f"{stamp:.15e}"
-
-
-def _kitti_line(T: np.ndarray) -> str:
-    return " ".join(f"{v:.12e}" for v in T[:3, :4].reshape(-1))
-
-
-def _write_labels(values: np.ndarray, points: int, path: Path) -> None:
-    values = np.asarray(values)
-    if values.shape != (points,):
-        raise ValueError(f"{path.name}: {values.shape[0] if values.ndim else 0} labels for {points} points")
-    np.ascontiguousarray(values, dtype="<u4").tofile(path)
-
-
-def write_kitti(
-    scans: Iterable[ScanLike],
-    root: Path | str,
-    sequence: str | int,
-    tr_velo_to_cam: Any,
-    *,
-    overwrite: bool = False,
-    labels: Callable[[Any], np.ndarray] | None = None,
-) -> WriteSummary:
-    """Write ``root/sequences/NN/`` (``velodyne/000000.bin``..., frames renumbered from 0 in
-    order; ``calib.txt`` with KITTI 00's P0-P3 and ``Tr``; ``times.txt``) and, when the scans have
-    poses, ``root/poses/NN.txt`` with the camera-frame ground truth ``Tr @ L_i @ inv(Tr)``.
-    ``labels``: a scan's SemanticKITTI class per point (``uint32``; the instance, in the upper 16
-    bits, is 0), written as ``labels/000000.label``... beside ``velodyne/``.
-
-    Other sequences in ``root`` are left alone; an existing sequence NN is an error unless
-    ``overwrite`` (then it is replaced whole, and a stale ``poses/NN.txt`` is removed)."""
-    root = Path(root)
-    name = f"{sequence:02d}" if isinstance(sequence, int) else str(sequence)
-    if not _SEQUENCE_NAME.match(name):
-        raise ValueError(f"sequence '{name}' is not a folder name (letters, digits, '_' or '-')")
-    tr = _tr_matrix(tr_velo_to_cam)
-    tr_inv = np.linalg.inv(tr)
-    seq_final = root / "sequences" / name
-    poses_final = root / "poses" / f"{name}.txt"
-    if (seq_final.exists() or poses_final.exists()) and not overwrite:
-        existing = seq_final if seq_final.exists() else poses_final
-        raise FileExistsError(f"{existing} exists (pass overwrite=True to replace sequence {name})")
-
-    with _staging(root, f"kitti-{name}") as tmp:
-        seq = tmp / "sequence"
-        (seq / "velodyne").mkdir(parents=True)
-        if labels is not None:
-            (seq / "labels").mkdir()
-        calib = [f"{key}: {values}" for key, values in KITTI_00_P.items()] + [f"Tr: {_kitti_line(tr)}"]
-        (seq / "calib.txt").write_text("\n".join(calib) + "\n")
-        poses_tmp = tmp / "poses.txt"
-        coverage = _PoseCoverage()
-        count = 0
-        with open(seq / "times.txt", "w") as times, open(poses_tmp, "w") as poses:
-            for index, scan in enumerate(scans):
-                pts = _points(scan, index)
-                stamp = _stamp(scan, index)
-                pose = _pose(scan, index)
-                coverage.check(pose, index)
-                np.ascontiguousarray(pts, dtype="<f4").tofile(seq / "velodyne" / f"{index:06d}.bin")
-                if labels is not None:
-                    _write_labels(labels(scan), len(pts), seq / "labels" / f"{index:06d}.label")
-                times.write(_kitti_time(stamp) + "\n")
-                if pose is not None:
-                    poses.write(_kitti_line(tr @ pose @ tr_inv) + "\n")
-                count += 1
-        if count == 0:
-            raise ValueError("no scans to write")
-
-        (root / "sequences").mkdir(parents=True, exist_ok=True)
-        _commit(seq, seq_final, overwrite, tmp)
-        if coverage.count:
-            (root / "poses").mkdir(parents=True, exist_ok=True)
-            os.replace(poses_tmp, poses_final)
-        elif poses_final.exists():
-            poses_final.unlink()  # overwrite without ground truth: the old one no longer matches
-    return WriteSummary(seq_final, "kitti", count, coverage.count)
-
-
-# --- ROS messages -------------------------------------------------------------------------------
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
@@ -441,12 +184,12 @@ class _McapRos2Sink:
 
 def _stream_ros(scans: Iterable[ScanLike], sink: _Sink, layout: Layout) -> tuple[int, int]:
     """Encode and hand each scan (and its pose) to the sink; returns (scans, poses)."""
-    coverage = _PoseCoverage()
+    coverage = PoseCoverage()
     count = 0
     for index, scan in enumerate(scans):
-        pts = _points(scan, index)
-        stamp = _stamp(scan, index)
-        pose = _pose(scan, index)
+        pts = checked_points(scan, index)
+        stamp = checked_stamp(scan, index)
+        pose = checked_pose(scan, index)
         coverage.check(pose, index)
         try:
             cloud = encode(pts, scan.point_time, scan.ring, layout)
@@ -489,7 +232,7 @@ def write_mcap(
 
     lay = get_layout(layout)
     topics = _Topics(lidar_topic, pose_topic, tf_topic, frame_id, world_frame)
-    with _staged_output(path, overwrite) as staged:
+    with staged_output(path, overwrite) as staged:
         with open(staged, "wb") as stream:
             writer = Writer(stream, chunk_size=chunk_size, compression=kinds[compression])
             count, poses = _stream_ros(scans, _McapRos2Sink(writer, topics), lay)
@@ -514,7 +257,7 @@ def write_bag1(
 
     lay = get_layout(layout)
     topics = _Topics(lidar_topic, pose_topic, tf_topic, frame_id, world_frame)
-    with _staged_output(path, overwrite) as staged:
+    with staged_output(path, overwrite) as staged:
         with Writer(staged) as writer:
             count, poses = _stream_ros(scans, _RosbagsSink(writer, ros1_typestore(), True, topics), lay)
     return WriteSummary(Path(path), "bag1", count, poses)
@@ -543,7 +286,7 @@ def write_bag2(
         raise ValueError(f"unknown rosbag2 storage '{storage}' (known: {', '.join(plugins)})")
     lay = get_layout(layout)
     topics = _Topics(lidar_topic, pose_topic, tf_topic, frame_id, world_frame)
-    with _staged_output(path, overwrite) as staged:
+    with staged_output(path, overwrite) as staged:
         with Writer(staged, version=version, storage_plugin=plugins[storage]) as writer:
             count, poses = _stream_ros(scans, _RosbagsSink(writer, ros2_typestore(), False, topics), lay)
     return WriteSummary(Path(path), f"bag2-{storage}", count, poses)
@@ -567,7 +310,7 @@ def write_result_mcap(
 
     final_topic = "/inaf/optimized" if odometry_poses is not None else "/inaf/odometry"
     sink_topics = _Topics("/inaf/map", final_topic, "/tf", frame_id, world_frame)
-    with _staged_output(path, True) as staged:
+    with staged_output(path, True) as staged:
         with open(staged, "wb") as stream:
             writer = Writer(stream)
             sink = _McapRos2Sink(writer, sink_topics)

@@ -15,20 +15,20 @@ import dataclasses
 import os
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from typing import Any
 
 import pyarrow as pa
 
-from inaf_batch.cache import CacheEntry, CacheStore, EntryWriter
-from inaf_batch.code_digest import code_digest, remembered_in
-from inaf_batch.config import Pipeline, build_section, stable_hash
+from inaf_batch.engine.cache import CacheEntry, CacheStore, EntryWriter
+from inaf_batch.engine.code_digest import code_digest, remembered_in
+from inaf_batch.engine.config import Pipeline, build_section, stable_hash
 from inaf_batch.errors import ConfigError, InputError
-from inaf_batch.schemas import TableSchema, load_schema
+from inaf_batch.engine.schemas import TableSchema, load_schema
 from inaf_batch.sources.base import Source
-from inaf_batch.streaming_handoff import compute_together
+from inaf_batch.engine.streaming_handoff import compute_together
 
 ProgressFn = Callable[[Iterable[Any], int, str], Iterator[Any]]
 
@@ -73,20 +73,6 @@ class Stage:
         return load_schema(self.schema)
 
 
-_REGISTRY: dict[str, Stage] = {}
-
-
-def register(stage: Stage) -> Stage:
-    _REGISTRY[stage.name] = stage
-    return stage
-
-
-def registry() -> dict[str, Stage]:
-    import inaf_batch.stages  # noqa: F401  (registers every stage on import)
-
-    return dict(_REGISTRY)
-
-
 @dataclass(frozen=True)
 class PlannedStage:
     stage: Stage
@@ -125,9 +111,8 @@ class Selection:
                 raise ConfigError(f"stage '{name}'", f"is not in this pipeline (stages: {', '.join(names)})")
 
 
-def ordered_stages(pipeline: Pipeline) -> list[Stage]:
-    """The pipeline's stages, checked to exist and to come after their inputs."""
-    stages = registry()
+def ordered_stages(pipeline: Pipeline, stages: Mapping[str, Stage]) -> list[Stage]:
+    """The pipeline's stages, found in the registry ``stages`` and checked to come after their inputs."""
     seen: set[str] = set()
     ordered = []
     for name in pipeline.stages:
@@ -162,6 +147,7 @@ def split_overrides(overrides: Iterable[tuple[str, str, Any]], stage_names: Iter
 
 def plan(
     pipeline: Pipeline,
+    stages: Mapping[str, Stage],
     source: Source,
     store: CacheStore,
     overrides: Iterable[tuple[str, str, Any]] = (),
@@ -169,7 +155,7 @@ def plan(
 ) -> list[PlannedStage]:
     """Resolve every stage's config and key, in order, and see which are already cached."""
     with remembered_in(store.root / CODE_MEMO_FILE):
-        return _plan(pipeline, source, store, overrides, extra_key)
+        return _plan(pipeline, stages, source, store, overrides, extra_key)
 
 
 # Beside the stage folders: the code digests' parse results, by each file's bytes (see code_digest).
@@ -178,12 +164,13 @@ CODE_MEMO_FILE = "code-digests.json"
 
 def _plan(
     pipeline: Pipeline,
+    registry: Mapping[str, Stage],
     source: Source,
     store: CacheStore,
     overrides: Iterable[tuple[str, str, Any]],
     extra_key: dict[str, str] | None,
 ) -> list[PlannedStage]:
-    stages = ordered_stages(pipeline)
+    stages = ordered_stages(pipeline, registry)
     by_section = split_overrides(overrides, (s.name for s in stages))
     keys: dict[str, str] = {}
     planned = []

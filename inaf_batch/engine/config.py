@@ -20,7 +20,7 @@ from typing import Any
 
 from inaf_batch.errors import ConfigError
 
-PIPELINES_DIR = Path(__file__).resolve().parent / "pipelines"  # package data; ./pipelines links here
+PIPELINES_DIR = Path(__file__).resolve().parents[1] / "pipelines"  # package data; ./pipelines links here
 
 
 @dataclass(frozen=True)

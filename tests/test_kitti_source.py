@@ -96,8 +96,17 @@ def test_bad_files_name_the_file_and_problem(kitti_copy, breakage, message):
             pass
 
 
-def test_read_bin_of_real_scan_is_finite():
+def test_read_bin_gives_the_points_as_written_and_refuses_a_partial_point(tmp_path):
     from tests.conftest import REAL_KITTI
 
-    points = read_bin(REAL_KITTI / "sequences/00/velodyne/000000.bin")
-    assert np.isfinite(points).all() and len(points) == 1993680 // 16
+    written = np.array([[1.5, -2.0, 0.25, 0.5], [10.0, 20.0, -1.0, 0.0]], dtype="<f4")
+    path = tmp_path / "000000.bin"
+    written.tofile(path)
+    points = read_bin(path)
+    assert points.dtype == np.float32 and points.shape == (2, 4)
+    np.testing.assert_array_equal(points, written)
+    path.write_bytes(path.read_bytes()[:-4])
+    with pytest.raises(InputError, match="not a multiple of 16"):
+        read_bin(path)
+    real = read_bin(REAL_KITTI / "sequences/00/velodyne/000000.bin")  # a real HDL-64 scan: ~124k finite points
+    assert np.isfinite(real).all() and 100_000 < len(real) < 150_000 and real[:, 3].max() <= 1.0

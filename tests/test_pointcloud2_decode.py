@@ -301,5 +301,7 @@ def test_fuzz_random_bytes_in_real_layouts(data, width, step):
     assert len(data) >= width * step and got.points.shape[0] + got.dropped == width
 
 
-def test_module_keeps_the_encoder_api():
-    assert pc2.encode is encode and set(pc2.DATATYPES) == set(range(1, 9))
+def test_every_pointfield_datatype_has_the_numpy_type_ros_defines():
+    # sensor_msgs/PointField: INT8=1 UINT8=2 INT16=3 UINT16=4 INT32=5 UINT32=6 FLOAT32=7 FLOAT64=8
+    ros = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
+    assert {datatype: np.dtype(t).str[1:] for datatype, t in pc2.DATATYPES.items()} == ros

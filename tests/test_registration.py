@@ -185,7 +185,8 @@ def test_pose_bookkeeping(street):
 def test_deterministic_bit_identical(street):
     _, scans, regs = street
     again = run(scans)
-    for a, b in zip(regs, again):
+    assert len(again) == len(regs) == len(scans) and not np.array_equal(regs[-1].pose, np.eye(4))
+    for a, b in zip(regs, again, strict=True):
         assert a.pose.tobytes() == b.pose.tobytes()
         assert a.relative.tobytes() == b.relative.tobytes()
         assert a.quality == b.quality
@@ -193,8 +194,11 @@ def test_deterministic_bit_identical(street):
 
 def test_thread_count_does_not_change_results(street):
     _, scans, regs = street
-    other = run(scans[:6], dataclasses.replace(IcpConfig(), num_threads=2))
-    for a, b in zip(regs[:6], other):
+    two = dataclasses.replace(IcpConfig(), num_threads=2)
+    assert ScanToMapOdometry(two).local_map.workers == 2  # the setting reaches the map's KD-tree queries
+    other = run(scans[:6], two)
+    assert len(other) == 6
+    for a, b in zip(regs[:6], other, strict=True):
         assert a.pose.tobytes() == b.pose.tobytes()
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -112,15 +111,6 @@ def test_keys_ring_is_yaw_invariant_sector_rolls(scans):
     assert ring_key(d).shape == (20,) and sector_key(d).shape == (60,)
 
 
-def test_descriptor_is_fast_on_a_real_scan(scans):
-    descriptor(scans[0])
-    t0 = time.perf_counter()
-    for s in scans:
-        descriptor(s)
-    per_scan = (time.perf_counter() - t0) / len(scans)
-    assert per_scan < 0.05, f"{per_scan * 1e3:.1f} ms per {len(scans[0])}-point scan"
-
-
 # --- distance and yaw ---------------------------------------------------------------------------
 
 
@@ -181,16 +171,6 @@ def test_distance_ignores_columns_empty_in_both_only():
         distance(q, q[:, :5])
 
 
-def test_distance_is_fast():
-    rng = np.random.default_rng(0)
-    a, b = rng.uniform(0, 5, (2, 20, 60)).astype(np.float32)
-    distance(a, b)
-    t0 = time.perf_counter()
-    for _ in range(200):
-        distance(a, b)
-    assert (time.perf_counter() - t0) / 200 < 1e-3
-
-
 def test_yaw_from_shift_range():
     assert yaw_from_shift(0, 60) == 0.0
     assert yaw_from_shift(54, 60) == pytest.approx(math.radians(36))
@@ -231,20 +211,17 @@ def test_database_excludes_recent_frames_and_finds_an_old_revisit(scans):
     assert found.yaw == yaw_from_shift(found.shift, 60)
 
 
-def test_database_agrees_with_brute_force_and_is_fast(scans):
+def test_database_agrees_with_brute_force(scans):
     """100 frames made of the 10 real scans under small random motions: the database's answers
     (tree + brute force over the entries newer than the tree) equal an exhaustive search when it
-    re-ranks every eligible entry, and it keeps well above 10 Hz."""
+    re-ranks every eligible entry (its speed is benchmarks/bench_loops.py's)."""
     cfg = ScanContextConfig(exclude_recent=20, tree_every=7, candidates=10)
     rng = np.random.default_rng(7)
     clouds = [
         moved(scans[f % 10], rng.uniform(-np.pi, np.pi), (*rng.uniform(-1.0, 1.0, 2), 0.0)) for f in range(100)
     ]
     db = ScanContextDatabase(cfg)
-    t0 = time.perf_counter()
     answers = [db.add(f, c) for f, c in enumerate(clouds)]
-    hz = len(clouds) / (time.perf_counter() - t0)
-    assert hz >= 10.0, f"{hz:.1f} Hz"
     assert answers[:21] == [None] * 21 and all(a is not None for a in answers[21:])
     # Each frame is matched with a motion of the same real scan or of a neighbour in the
     # sequence (the car moves about a metre per scan, the motions are up to 1.4 m).

@@ -27,7 +27,7 @@ import pickle
 import random
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -385,137 +385,149 @@ def train(
                 stale.unlink()
 
     train_idx, val_idx = _load_or_make_split(out_dir, n, config, reuse=resume, given=split)
-
-    def loader(indices: np.ndarray, shuffle: bool) -> tuple[DataLoader, torch.Generator]:
-        generator = torch.Generator()
-        generator.manual_seed(config.seed)
-        return DataLoader(Subset(dataset, indices.tolist()), batch_size=config.batch_size, shuffle=shuffle,
-                          generator=generator, num_workers=0), generator
-
-    train_loader, loader_gen = loader(train_idx, shuffle=True)
-    val_loader, _ = loader(val_idx, shuffle=False)
+    train_loader, loader_gen = _loader(dataset, train_idx, config, shuffle=True)
+    val_loader, _ = _loader(dataset, val_idx, config, shuffle=False)
 
     model.to(device)
     optimizer, scheduler = make_optimizer(model, config)
-
-    history: list[dict[str, Any]] = []
-    start_epoch, step, best_val, best_epoch, bad_epochs = 1, 0, math.inf, 0, 0
+    run = _Run()
     if resuming:
-        state = _load_last(last_path, config, train_idx, val_idx)
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        start_epoch = int(state["epoch"]) + 1
-        step = int(state["step"])
-        best_val = float(state["best_val_loss"])
-        best_epoch = int(state["best_epoch"])
-        bad_epochs = int(state["bad_epochs"])
-        history = [dict(h) for h in state["history"]]
-        _set_rng_state(state["rng"], loader_gen)
+        run = _restore(_load_last(last_path, config, train_idx, val_idx), model, optimizer, scheduler, loader_gen)
     else:
         _seed_everything(config.seed)
 
-    deterministic_before = torch.are_deterministic_algorithms_enabled()
-    warn_only_before = torch.is_deterministic_algorithms_warn_only_enabled()
-    torch.use_deterministic_algorithms(True, warn_only=True)
-
-    stopped_early = bad_epochs >= config.patience
+    run.stopped_early = run.bad_epochs >= config.patience
     bar = None
     try:
-        if progress and not stopped_early and start_epoch <= config.max_epochs:
-            from tqdm import tqdm
-
-            bar = tqdm(
-                total=config.max_epochs,
-                initial=start_epoch - 1,
-                desc=describe.get("title", "train") if describe else "train",
-                unit="epoch",
-                file=sys.stderr,
-                dynamic_ncols=True,
-            )
-        epoch = start_epoch
-        while not stopped_early and epoch <= config.max_epochs:
-            started = time.perf_counter()
-            model.train()
-            total, count, lr = 0.0, 0, optimizer.param_groups[0]["lr"]
-            for batch in train_loader:
-                batch = _to_device(batch, device)
-                optimizer.zero_grad(set_to_none=True)
-                loss = _as_loss(loss_fn(model, batch))
-                value = float(loss.detach())
-                if not math.isfinite(value):
-                    raise TrainingDiverged(f"{out_dir}: the training loss is {value} at epoch {epoch}, step {step}")
-                loss.backward()
-                if config.grad_clip is not None:
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-                lr = optimizer.param_groups[0]["lr"]
-                optimizer.step()
-                scheduler.step()
-                step += 1
-                size = _batch_len(batch) or 1
-                total += value * size
-                count += size
-                if bar is not None:  # an epoch can take minutes: show where it is
-                    bar.set_postfix_str(f"{count}/{len(train_idx)} samples, loss {total / count:.4g}")
-            train_loss = total / count if count else float("nan")
-            val_loss = _run_validation(model, val_loader, loss_fn, device)
-
-            improved = val_loss < best_val
-            if improved:
-                best_val, best_epoch, bad_epochs = val_loss, epoch, 0
-                _save_best_model(model, best_path, save_best)
-            else:
-                bad_epochs += 1
-            history.append(
-                {
-                    "epoch": epoch,
-                    "train_loss": train_loss,
-                    "val_loss": val_loss,
-                    "lr": lr,
-                    "step": step,
-                    "seconds": time.perf_counter() - started,
-                }
-            )
-            stopped_early = bad_epochs >= config.patience
-            _atomic_torch_save(
-                {
-                    "format": _CHECKPOINT_FORMAT,
-                    "config": config.to_dict(),
-                    "model": model.state_dict(),
-                    "optimizer": optimizer.state_dict(),
-                    "scheduler": scheduler.state_dict(),
-                    "epoch": epoch,
-                    "step": step,
-                    "best_val_loss": best_val,
-                    "best_epoch": best_epoch,
-                    "bad_epochs": bad_epochs,
-                    "history": history,
-                    "split": {"train": torch.from_numpy(train_idx), "val": torch.from_numpy(val_idx)},
-                    "rng": _rng_state(loader_gen),
-                },
-                last_path,
-            )
-            _write_history(out_dir, config, describe, history, best_epoch, best_val, stopped_early)
-            _write_curve(out_dir / CURVE_FILE, history, best_epoch, describe)
-            if bar is not None:
-                bar.set_postfix(train=f"{train_loss:.4g}", val=f"{val_loss:.4g}", lr=f"{lr:.3g}", refresh=False)
-                bar.update(1)
-            if epoch_callback is not None:
-                epoch_callback(epoch, val_loss)
-            epoch += 1
+        with _deterministic():
+            if progress and not run.stopped_early and run.epoch <= config.max_epochs:
+                bar = _progress_bar(config, run.epoch, describe)
+            while not run.stopped_early and run.epoch <= config.max_epochs:
+                started = time.perf_counter()
+                train_loss, lr = _train_epoch(model, train_loader, loss_fn, optimizer, scheduler, config, device, run, out_dir,
+                                              bar, len(train_idx))
+                val_loss = _run_validation(model, val_loader, loss_fn, device)
+                if val_loss < run.best_val:
+                    run.best_val, run.best_epoch, run.bad_epochs = val_loss, run.epoch, 0
+                    _save_best_model(model, best_path, save_best)
+                else:
+                    run.bad_epochs += 1
+                run.history.append({"epoch": run.epoch, "train_loss": train_loss, "val_loss": val_loss, "lr": lr, "step": run.step,
+                                    "seconds": time.perf_counter() - started})
+                run.stopped_early = run.bad_epochs >= config.patience
+                _save_last(last_path, config, model, optimizer, scheduler, run, train_idx, val_idx, loader_gen)
+                _write_history(out_dir, config, describe, run.history, run.best_epoch, run.best_val, run.stopped_early)
+                _write_curve(out_dir / CURVE_FILE, run.history, run.best_epoch, describe)
+                if bar is not None:
+                    bar.set_postfix(train=f"{train_loss:.4g}", val=f"{val_loss:.4g}", lr=f"{lr:.3g}", refresh=False)
+                    bar.update(1)
+                if epoch_callback is not None:
+                    epoch_callback(run.epoch, val_loss)
+                run.epoch += 1
     finally:
         model.to("cpu")
         if bar is not None:
             bar.close()
-        torch.use_deterministic_algorithms(deterministic_before, warn_only=warn_only_before)
 
-    return TrainResult(
-        best_epoch=best_epoch,
-        best_val_loss=best_val,
-        epochs_run=len(history),
-        stopped_early=stopped_early,
-        history=history,
-        checkpoint=best_path,
+    return TrainResult(best_epoch=run.best_epoch, best_val_loss=run.best_val, epochs_run=len(run.history),
+                       stopped_early=run.stopped_early, history=run.history, checkpoint=best_path)
+
+
+@dataclass
+class _Run:
+    """Where a training run stands: what a resumed run restores from ``last.pt``."""
+
+    epoch: int = 1  # the next epoch to run, 1-based
+    step: int = 0
+    best_val: float = math.inf
+    best_epoch: int = 0
+    bad_epochs: int = 0
+    stopped_early: bool = False
+    history: list[dict[str, Any]] = field(default_factory=list)
+
+
+def _loader(dataset: Dataset, indices: np.ndarray, config: TrainConfig, shuffle: bool) -> tuple[DataLoader, torch.Generator]:
+    generator = torch.Generator()
+    generator.manual_seed(config.seed)
+    return DataLoader(Subset(dataset, indices.tolist()), batch_size=config.batch_size, shuffle=shuffle,
+                      generator=generator, num_workers=0), generator
+
+
+def _restore(state: dict[str, Any], model: torch.nn.Module, optimizer: Any, scheduler: Any, loader_gen: torch.Generator) -> _Run:
+    model.load_state_dict(state["model"])
+    optimizer.load_state_dict(state["optimizer"])
+    scheduler.load_state_dict(state["scheduler"])
+    run = _Run(epoch=int(state["epoch"]) + 1, step=int(state["step"]), best_val=float(state["best_val_loss"]),
+               best_epoch=int(state["best_epoch"]), bad_epochs=int(state["bad_epochs"]), history=[dict(h) for h in state["history"]])
+    _set_rng_state(state["rng"], loader_gen)
+    return run
+
+
+@contextlib.contextmanager
+def _deterministic() -> Iterator[None]:
+    """torch's deterministic algorithms (warning where none exists), as they were afterwards."""
+    before, warn_only_before = torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled()
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(before, warn_only=warn_only_before)
+
+
+def _progress_bar(config: TrainConfig, first_epoch: int, describe: dict[str, Any] | None) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(total=config.max_epochs, initial=first_epoch - 1, desc=describe.get("title", "train") if describe else "train",
+                unit="epoch", file=sys.stderr, dynamic_ncols=True)
+
+
+def _train_epoch(model: torch.nn.Module, loader: DataLoader, loss_fn: Callable[[torch.nn.Module, Any], torch.Tensor],
+                 optimizer: Any, scheduler: Any, config: TrainConfig, device: str, run: _Run, out_dir: Path, bar: Any,
+                 samples: int) -> tuple[float, float]:
+    """One pass over the training batches: (mean training loss, the learning rate of its last step)."""
+    model.train()
+    total, count, lr = 0.0, 0, optimizer.param_groups[0]["lr"]
+    for batch in loader:
+        batch = _to_device(batch, device)
+        optimizer.zero_grad(set_to_none=True)
+        loss = _as_loss(loss_fn(model, batch))
+        value = float(loss.detach())
+        if not math.isfinite(value):
+            raise TrainingDiverged(f"{out_dir}: the training loss is {value} at epoch {run.epoch}, step {run.step}")
+        loss.backward()
+        if config.grad_clip is not None:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+        lr = optimizer.param_groups[0]["lr"]
+        optimizer.step()
+        scheduler.step()
+        run.step += 1
+        size = _batch_len(batch) or 1
+        total += value * size
+        count += size
+        if bar is not None:  # an epoch can take minutes: show where it is
+            bar.set_postfix_str(f"{count}/{samples} samples, loss {total / count:.4g}")
+    return (total / count if count else float("nan")), lr
+
+
+def _save_last(path: Path, config: TrainConfig, model: torch.nn.Module, optimizer: Any, scheduler: Any, run: _Run,
+               train_idx: np.ndarray, val_idx: np.ndarray, loader_gen: torch.Generator) -> None:
+    _atomic_torch_save(
+        {
+            "format": _CHECKPOINT_FORMAT,
+            "config": config.to_dict(),
+            "model": model.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(),
+            "epoch": run.epoch,
+            "step": run.step,
+            "best_val_loss": run.best_val,
+            "best_epoch": run.best_epoch,
+            "bad_epochs": run.bad_epochs,
+            "history": run.history,
+            "split": {"train": torch.from_numpy(train_idx), "val": torch.from_numpy(val_idx)},
+            "rng": _rng_state(loader_gen),
+        },
+        path,
     )
 
 

@@ -14,7 +14,7 @@ from inaf_batch.errors import InputError
 from inaf_batch.io.kitti_drive import write_kitti
 from inaf_batch.io.ros_logs import write_bag1, write_bag2, write_mcap
 from inaf_batch.sim.drive import DriveConfig, SimulatedDrive
-from inaf_batch.sim.scene import SCENE_KINDS, SEMANTIC_KITTI, SceneConfig
+from inaf_batch.sim.layout import SCENE_KINDS, SEMANTIC_KITTI, SceneConfig
 from inaf_batch.sim.sensor import Hdl64Config
 from inaf_batch.sim.trajectory import KITTI_TR, PRESETS
 from inaf_batch.sources.base import FrameSelection

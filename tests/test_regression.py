@@ -34,7 +34,7 @@ def _simulate(root: Path, sequence: str, frames: tuple[int, int]) -> None:
     columns (500 a turn): four times faster to simulate and to register, enough for ICP."""
     from inaf_batch.io.kitti_drive import write_kitti
     from inaf_batch.sim.drive import DriveConfig, SimulatedDrive
-    from inaf_batch.sim.scene import SceneConfig
+    from inaf_batch.sim.layout import SceneConfig
     from inaf_batch.sim.sensor import Hdl64Config
     from inaf_batch.sim.trajectory import KITTI_TR
     from inaf_batch.simulate import _default_scene

@@ -101,7 +101,7 @@ def test_out_naming_the_file_writes_that_file(tmp_path, fmt, out):
 
 def test_labels_are_written_as_semantic_kitti_per_point(tmp_path):
     from inaf_batch.sim.drive import DriveConfig, SimulatedDrive
-    from inaf_batch.sim.scene import SEMANTIC_KITTI, SceneConfig
+    from inaf_batch.sim.layout import SEMANTIC_KITTI, SceneConfig
 
     root = tmp_path / "kitti"
     done = cli("simulate", "--trajectory", "kitti:07", "--frames", FRAMES, "--seed", "1", "--labels", "--out", root)

@@ -1,8 +1,9 @@
 """The built-in LiDAR drive simulator (numpy in, dataclasses out; no file formats, no CLI).
 
 * :mod:`.trajectory` - ground-truth LiDAR trajectories: presets and the real KITTI ones;
+* :mod:`.layout` - the scene kinds and their road cross-sections, labels and materials;
 * :mod:`.scene` - procedural worlds (urban, suburban, corridor, highway) laid along a
-  trajectory, ray-cast with Open3D, with moving vehicles;
+  trajectory, with moving vehicles; :mod:`.ray_cast` casts rays into them with Open3D;
 * :mod:`.sensor` - a Velodyne HDL-64E with a rolling sweep, noise, dropouts and intensity;
 * :mod:`.drive` - the three together, scan by scan, deterministic for a seed.
 
@@ -14,11 +15,12 @@
 from importlib import import_module
 from typing import Any
 
-# Imported on first use, so that reading the writers (as every run's export does) does not load
-# Open3D's ray caster with the scene module.
+# Imported on first use, so that a name that needs no geometry (a scene kind, a label) does not
+# load Open3D's ray caster with the scene module.
 _HOME = {
     **dict.fromkeys(("DriveConfig", "SimulatedDrive", "frame_rng"), "drive"),
-    **dict.fromkeys(("LABELS", "LAYOUTS", "SCENE_KINDS", "Label", "RayHits", "Scene", "SceneConfig"), "scene"),
+    **dict.fromkeys(("LABELS", "LAYOUTS", "SCENE_KINDS", "SEMANTIC_KITTI", "Label", "RayHits", "SceneConfig"), "layout"),
+    "Scene": "scene",
     **dict.fromkeys(("HDL64_ELEVATIONS_DEG", "Hdl64Config", "SimScan", "simulate_scan"), "sensor"),
     **dict.fromkeys(("KITTI_TR", "PRESETS", "Trajectory", "kitti", "parse", "preset"), "trajectory"),
 }

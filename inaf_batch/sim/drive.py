@@ -18,7 +18,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .scene import Scene, SceneConfig
+from .layout import SceneConfig
+from .scene import Scene
 from .sensor import Hdl64Config, SimScan, simulate_scan
 from .trajectory import Trajectory, parse
 

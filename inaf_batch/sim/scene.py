@@ -2,7 +2,8 @@
 
 :meth:`Scene.along` builds, once per drive, a static world of triangle meshes around the
 trajectory and a set of moving vehicles with paths of their own; :meth:`Scene.cast` intersects
-rays with both at given times.
+rays with both at given times (:mod:`inaf_batch.sim.ray_cast`). The scene kinds, labels and
+materials are in :mod:`inaf_batch.sim.layout`.
 
 Layout
 ------
@@ -11,7 +12,7 @@ of arc length, lowered by ``mount_height`` along the (lightly smoothed) pose z a
 heading from the path and the cross slope from the pose, and straight, level-headed extensions
 of ``extension`` m beyond both ends. The ego vehicle drives in the rightmost lane (right-hand
 traffic); the lateral coordinate ``u`` is positive to the left. The cross-section per kind
-(lanes, parking, median, kerb, sidewalk) is in :data:`LAYOUTS`.
+(lanes, parking, median, kerb, sidewalk) is in :data:`inaf_batch.sim.layout.LAYOUTS`.
 
 * ``urban``: a two-lane street with parking lanes, dashed centre line, kerbs (0.13 m) and 3 m
   sidewalks; blocks of buildings (8-24 m tall) with varied set-back, facade protrusions, gaps,
@@ -47,178 +48,17 @@ from __future__ import annotations
 import math
 import time as _time
 import zlib
-from dataclasses import dataclass, field
-from enum import IntEnum
 
 import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
 from . import meshes
+from .layout import FACADE, GLASS, LABELS, OPAQUE, Label, SceneConfig
+from .ray_cast import RayCasting
 from .trajectory import Trajectory
 
-__all__ = [
-    "LABELS",
-    "LAYOUTS",
-    "Label",
-    "RayHits",
-    "RoadLayout",
-    "SCENE_KINDS",
-    "Scene",
-    "SceneConfig",
-]
-
-SCENE_KINDS = ("urban", "suburban", "corridor", "highway")
-
-
-class Label(IntEnum):
-    """Semantic class of a surface (``RayHits.label``, ``SimScan.label``)."""
-
-    NONE = 0
-    ROAD = 1
-    LANE_MARKING = 2
-    SIDEWALK = 3
-    KERB = 4
-    TERRAIN = 5
-    BUILDING = 6
-    WALL = 7
-    FENCE = 8
-    POLE = 9
-    TRUNK = 10
-    VEGETATION = 11
-    PARKED_CAR = 12
-    VEHICLE = 13  # moving
-    TUNNEL = 14
-    BARRIER = 15
-    SIGN = 16
-
-
-LABELS = tuple(label.name.lower().replace("_", "-") for label in Label)
-
-# SemanticKITTI's class ids (its semantic-kitti.yaml) for each Label: kerbs count as sidewalk;
-# tunnel walls, plain walls and barriers as other-structure; a moving vehicle is moving-car.
-_SEMANTIC_KITTI_IDS = {
-    Label.NONE: 0, Label.ROAD: 40, Label.LANE_MARKING: 60, Label.SIDEWALK: 48, Label.KERB: 48, Label.TERRAIN: 72,
-    Label.BUILDING: 50, Label.WALL: 52, Label.FENCE: 51, Label.POLE: 80, Label.TRUNK: 71, Label.VEGETATION: 70,
-    Label.PARKED_CAR: 10, Label.VEHICLE: 252, Label.TUNNEL: 52, Label.BARRIER: 52, Label.SIGN: 81,
-}
-SEMANTIC_KITTI = np.array([_SEMANTIC_KITTI_IDS[label] for label in Label], dtype=np.uint32)  # indexed by a Label's value
-
-# Materials (RayHits.material): how a surface treats the beam beyond its albedo.
-OPAQUE = 0
-GLASS = 1  # car windows, facade windows: the sensor often gets no return or one from behind
-FACADE = 2  # building walls: windows in a regular grid become GLASS at cast time
-GROUND_LABELS = (Label.ROAD, Label.LANE_MARKING, Label.SIDEWALK, Label.TERRAIN)
-
-
-@dataclass(frozen=True)
-class RoadLayout:
-    """Cross-section of a scene kind (metres; ``u`` positive to the left of the ego lane)."""
-
-    lane_width: float
-    lanes: int  # per direction
-    parking_right: float
-    parking_left: float
-    shoulder: float  # outside each carriageway
-    median: float
-    sidewalk: float
-    verge: float  # grass strip beyond the sidewalk (at sidewalk height)
-    kerb: float  # kerb height
-    centre_line: str  # "dashed", "solid" or "none"
-    traffic: float  # default moving vehicles per 100 m of road (all lanes)
-    parked_cars: float  # default per 100 m per parking side
-    trees: float  # default per 100 m per side
-    poles: float  # default lamp posts per 100 m per side
-    vehicle_speed: tuple[float, float]  # m/s
-    terrain_radius: float
-
-    @property
-    def u_right(self) -> float:
-        return -0.5 * self.lane_width - self.parking_right - self.shoulder
-
-    @property
-    def u_centre(self) -> float:
-        return 0.5 * self.lane_width + (self.lanes - 1) * self.lane_width + 0.5 * self.median
-
-    @property
-    def u_left(self) -> float:
-        return (0.5 * self.lane_width + (2 * self.lanes - 1) * self.lane_width + self.median
-                + self.parking_left + self.shoulder)
-
-    @property
-    def lanes_left_edge(self) -> float:
-        return self.u_left - self.parking_left - self.shoulder
-
-    def lane_centres(self) -> tuple[np.ndarray, np.ndarray]:
-        """(same-direction lanes other than the ego's, oncoming lanes) centre ``u``."""
-        w, n = self.lane_width, self.lanes
-        same = w * np.arange(1, n)
-        first_oncoming = 0.5 * w + (n - 1) * w + self.median + 0.5 * w
-        oncoming = first_oncoming + w * np.arange(n)
-        return same, oncoming
-
-
-LAYOUTS: dict[str, RoadLayout] = {
-    "urban": RoadLayout(3.5, 1, 2.1, 2.1, 0.8, 0.0, 3.0, 0.0, 0.13, "dashed",
-                        traffic=2.0, parked_cars=4.5, trees=6.0, poles=3.0,
-                        vehicle_speed=(7.0, 13.0), terrain_radius=70.0),
-    "suburban": RoadLayout(3.0, 1, 2.0, 0.0, 0.0, 0.0, 2.0, 1.5, 0.12, "none",
-                           traffic=1.0, parked_cars=3.0, trees=8.0, poles=2.5,
-                           vehicle_speed=(7.0, 12.0), terrain_radius=80.0),
-    "corridor": RoadLayout(3.5, 1, 0.0, 0.0, 0.5, 0.0, 1.0, 0.0, 0.25, "solid",
-                           traffic=1.0, parked_cars=0.0, trees=0.0, poles=0.0,
-                           vehicle_speed=(10.0, 15.0), terrain_radius=40.0),
-    "highway": RoadLayout(3.6, 3, 0.0, 0.0, 2.5, 3.0, 0.0, 4.0, 0.0, "solid",
-                          traffic=2.5, parked_cars=0.0, trees=1.5, poles=1.0,
-                          vehicle_speed=(20.0, 30.0), terrain_radius=100.0),
-}
-
-
-@dataclass(frozen=True)
-class SceneConfig:
-    """What to lay along the trajectory. ``None`` densities take the kind's default (LAYOUTS)."""
-
-    kind: str = "urban"
-    seed: int = 0
-    traffic: float | None = None  # moving vehicles per 100 m of road, all lanes together
-    parked_cars: float | None = None  # per 100 m per side with a parking lane
-    trees: float | None = None  # per 100 m per side
-    poles: float | None = None  # lamp posts per 100 m per side
-    buildings: float = 1.0  # building density factor (0 = none)
-    mount_height: float = 1.73  # LiDAR above the road (KITTI); the drive sets it from the sensor
-    extension: float = 150.0  # straight road laid beyond both ends of the trajectory, m
-    terrain_radius: float | None = None  # heightfield ground within this distance of the path
-
-    def __post_init__(self) -> None:
-        if self.kind not in SCENE_KINDS:
-            raise ValueError(f"unknown scene kind {self.kind!r}; expected one of {', '.join(SCENE_KINDS)}")
-        for name in ("traffic", "parked_cars", "trees", "poles"):
-            v = getattr(self, name)
-            if v is not None and v < 0:
-                raise ValueError(f"SceneConfig.{name} must be >= 0, got {v}")
-        if self.mount_height <= 0:
-            raise ValueError("mount_height must be > 0")
-
-    @property
-    def layout(self) -> RoadLayout:
-        return LAYOUTS[self.kind]
-
-    def density(self, name: str) -> float:
-        v = getattr(self, name)
-        return float(getattr(self.layout, name) if v is None else v)
-
-
-@dataclass(frozen=True, eq=False)
-class RayHits:
-    """First hits of M rays. Missing rays: ``distance`` inf, normal 0, label NONE."""
-
-    distance: np.ndarray  # (M,) float32 m along the (unit) direction; inf = no hit
-    normal: np.ndarray  # (M, 3) float32 unit, facing the ray origin
-    reflectivity: np.ndarray  # (M,) float32 material albedo 0..1
-    dynamic: np.ndarray  # (M,) bool: a moving vehicle
-    label: np.ndarray  # (M,) uint8 Label
-    material: np.ndarray = field(default=None)  # type: ignore[assignment]  # (M,) uint8: OPAQUE or GLASS
-
+__all__ = ["Scene"]
 
 # ------------------------------------------------------------------------------ helpers
 def _normalize(v: np.ndarray) -> np.ndarray:
@@ -384,7 +224,7 @@ class _Builder:
 
 
 # ------------------------------------------------------------------------------ Scene
-class Scene:
+class Scene(RayCasting):
     """A static ray-casting world plus moving vehicles, built along one trajectory."""
 
     def __init__(self) -> None:  # use Scene.along
@@ -1175,199 +1015,6 @@ class Scene:
         self.triangles_per_label = {LABELS[i]: int(c) for i, c in enumerate(counts) if c}
 
     # ------------------------------------------------------------------------- casting
-    def cast(self, origins: np.ndarray, directions: np.ndarray, time: float | np.ndarray) -> RayHits:
-        """First hits of rays (world frame, (M, 3) each, unit ``directions``) with the static
-        world (one Open3D ``cast_rays`` call) and the moving vehicles at ``time`` (s, the
-        trajectory's clock: a scalar, or one per ray as a rolling sweep needs)."""
-        o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
-        d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
-        if o.shape != d.shape:
-            raise ValueError(f"origins {o.shape} and directions {d.shape} differ")
-        m = len(o)
-        times = np.broadcast_to(np.asarray(time, dtype=np.float64), (m,))
-        ol = o - self.origin
-        rays = np.empty((m, 6), dtype=np.float32)
-        rays[:, :3] = ol
-        rays[:, 3:] = d
-        ans = self._rc.cast_rays(o3d.core.Tensor(rays))
-        dist = ans["t_hit"].numpy().astype(np.float32, copy=True)
-        normal = ans["primitive_normals"].numpy().astype(np.float32, copy=True)
-        hit = np.isfinite(dist)
-        gid = ans["geometry_ids"].numpy()
-        pid = ans["primitive_ids"].numpy()
-        refl = np.zeros(m, dtype=np.float32)
-        label = np.zeros(m, dtype=np.uint8)
-        material = np.zeros(m, dtype=np.uint8)
-        if np.any(hit):
-            prim = self._geom_offset[gid[hit].astype(np.int64)] + pid[hit].astype(np.int64)
-            refl[hit] = self._prim_refl[prim]
-            label[hit] = self._prim_label[prim]
-            material[hit] = self._prim_material[prim]
-            self._texture(ol, d, dist, normal, refl, label, material)
-        normal[~hit] = 0.0
-        dynamic = np.zeros(m, dtype=bool)
-        if len(self.vehicles["d0"]) and m:
-            self._cast_vehicles(ol, d, times, dist, normal, refl, label, dynamic, material)
-        flip = (normal[:, 0] * d[:, 0] + normal[:, 1] * d[:, 1] + normal[:, 2] * d[:, 2]) > 0
-        normal[flip] *= -1.0
-        return RayHits(dist, normal, refl, dynamic, label, material)
-
-    # Fixed surface textures in world coordinates (the same in every frame): albedo variation on
-    # the ground and facades, and a grid of windows on building walls.
-    _TEX_K = np.array([[0.61, 0.13], [-0.21, 1.37], [2.9, -1.1], [-1.7, -3.3]])
-    _TEX_PH = np.array([0.3, 1.9, 4.1, 5.3])
-
-    def _texture(self, o, d, dist, normal, refl, label, material) -> None:
-        idx = np.flatnonzero(np.isfinite(dist))
-        p = o[idx] + dist[idx, None].astype(np.float64) * d[idx]
-        lab = label[idx]
-        ground = np.isin(lab, (Label.ROAD, Label.LANE_MARKING, Label.SIDEWALK, Label.TERRAIN))
-        g = idx[ground]
-        if len(g):
-            tex = np.sin(p[ground, :2] @ self._TEX_K.T + self._TEX_PH).mean(axis=1)
-            refl[g] = np.clip(refl[g] * (1.0 + 0.25 * tex), 0.02, 1.0)
-        fac = material[idx] == FACADE
-        f = idx[fac]
-        if len(f):
-            n = normal[f].astype(np.float64)
-            pf = p[fac]
-            nh = np.hypot(n[:, 0], n[:, 1])
-            wall = nh > 0.9
-            along = (-n[:, 1] * pf[:, 0] + n[:, 0] * pf[:, 1]) / np.maximum(nh, 1e-6)
-            fa = np.mod(along / 3.2, 1.0)
-            fz = np.mod((pf[:, 2] + 0.6) / 3.1, 1.0)
-            window = wall & (fa > 0.2) & (fa < 0.7) & (fz > 0.3) & (fz < 0.85)
-            material[f] = np.where(window, GLASS, OPAQUE)
-            refl[f] = np.clip(refl[f] * (1.0 + 0.15 * np.sin(1.7 * along + 2.3 * pf[:, 2])), 0.02, 1.0)
-
-    def _cast_vehicles(self, o, d, times, dist, normal, refl, label, dynamic, material) -> None:
-        t0, t1 = float(times.min()), float(times.max())
-        t_mid, t_half = 0.5 * (t0 + t1), 0.5 * (t1 - t0)
-        lo_o, hi_o = o.min(axis=0), o.max(axis=0)
-        o_mean = 0.5 * (lo_o + hi_o)
-        spread = 0.5 * float(np.hypot(*(hi_o[:2] - lo_o[:2])))
-        # Over one cast (a sweep: 0.1 s) each vehicle's position and heading are interpolated
-        # linearly between its poses at t_mid - dt, t_mid, t_mid + dt (exact on straights,
-        # millimetres on curves).
-        dt = max(t_half, 1e-3)
-        Pa, Pm, Pb = (self.vehicle_poses(t) for t in (t_mid - dt, t_mid, t_mid + dt))
-        centre = Pm[:, :3, 3] - self.origin
-        rel = centre[:, :2] - o_mean[:2]
-        dist_c = np.linalg.norm(rel, axis=1)
-        motion = np.abs(self.vehicles["velocity"]) * t_half
-        reach = self._veh_radius + motion + spread
-        near = dist_c - reach < 130.0
-        # hide vehicles overlapping the ego car (a revisit of the road in the other direction)
-        ego = self.trajectory.interpolate(np.array([t_mid]))[0]
-        loc = (centre - (ego[:3, 3] - self.origin)) @ ego[:3, :3]
-        clash = (np.abs(loc[:, 0]) < 0.5 * self.vehicles["length"] + 4.5) & (np.abs(loc[:, 1]) < 0.5 * self.vehicles["width"] + 1.5) & (np.abs(loc[:, 2]) < 4.0)
-        cand = np.flatnonzero(near & ~clash)
-        if len(cand) == 0:
-            return
-        dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
-        az = np.arctan2(dy, dx)
-        order = np.argsort(az, kind="stable")
-        az_sorted = az[order]
-        box_owner = self._veh_box["owner"]
-        everything = np.arange(len(o))
-        for v in cand:
-            R = reach[v] + 0.3
-            # azimuth window: the corners of the footprint grown by the motion and the spread
-            # of the ray origins, seen from the mean origin
-            fx, fy = Pm[v, 0, 0], Pm[v, 1, 0]
-            hl = 0.5 * self.vehicles["length"][v] + motion[v] + spread + 0.3
-            hw = 0.5 * self.vehicles["width"][v] + spread + 0.3
-            lx = rel[v, 0] * fx + rel[v, 1] * fy
-            ly = -rel[v, 0] * fy + rel[v, 1] * fx
-            if abs(lx) <= hl and abs(ly) <= hw:
-                rays = everything
-            else:
-                a0 = math.atan2(rel[v, 1], rel[v, 0])
-                sx = np.array([hl, hl, -hl, -hl])
-                sy = np.array([hw, -hw, hw, -hw])
-                cx = rel[v, 0] + sx * fx - sy * fy
-                cy = rel[v, 1] + sx * fy + sy * fx
-                da = np.mod(np.arctan2(cy, cx) - a0 + np.pi, 2 * np.pi) - np.pi
-                lo, hi = a0 + float(da.min()), a0 + float(da.max())
-                parts = []
-                for a, b in ((lo, hi), (lo - 2 * np.pi, hi - 2 * np.pi), (lo + 2 * np.pi, hi + 2 * np.pi)):
-                    i0, i1 = np.searchsorted(az_sorted, [a, b])
-                    if i1 > i0:
-                        parts.append(order[i0:i1])
-                if not parts:
-                    continue
-                rays = np.concatenate(parts) if len(parts) > 1 else parts[0]
-            # rays passing within R of the vehicle (2D), ahead, in its elevation band, not
-            # stopped by a static surface before reaching it
-            wx = centre[v, 0] - o[rays, 0]
-            wy = centre[v, 1] - o[rays, 1]
-            rdx, rdy = dx[rays], dy[rays]
-            cross = wx * rdy - wy * rdx
-            along = wx * rdx + wy * rdy
-            h2 = rdx * rdx + rdy * rdy
-            dmin = max(dist_c[v] - R, 0.0)
-            dzv = centre[v, 2] - o_mean[2]
-            top = math.atan2(dzv + 5.0 + spread, max(dmin, 0.5))
-            bottom = math.atan2(dzv - 1.0 - spread, max(dmin, 0.5) if dzv - 1.0 - spread < 0 else dist_c[v] + R)
-            rdz = dz[rays]
-            keep = (cross * cross <= R * R * h2) & (along > -R) & (rdz <= math.sin(top)) & (rdz >= math.sin(bottom)) & (dist[rays] > dmin)
-            rays = rays[keep]
-            if len(rays) == 0:
-                continue
-            f = ((times[rays] - t_mid) / dt)[:, None]
-            pa, pm, pb = Pa[v, :3, 3], Pm[v, :3, 3], Pb[v, :3, 3]
-            p = np.where(f < 0, pm + f * (pm - pa), pm + f * (pb - pm)) - self.origin
-            ha, hm, hb = Pa[v, :2, 0], Pm[v, :2, 0], Pb[v, :2, 0]
-            head = np.where(f < 0, hm + f * (hm - ha), hm + f * (hb - hm))
-            head /= np.linalg.norm(head, axis=1, keepdims=True)
-            cx_, cy_ = head[:, 0], head[:, 1]  # forward (cx, cy), left (-cy, cx)
-            q = o[rays] - p
-            ol = (q[:, 0] * cx_ + q[:, 1] * cy_, -q[:, 0] * cy_ + q[:, 1] * cx_, q[:, 2])
-            rdx, rdy, rdz = dx[rays], dy[rays], dz[rays]
-            dl = (rdx * cx_ + rdy * cy_, -rdx * cy_ + rdy * cx_, rdz)
-            with np.errstate(divide="ignore"):
-                inv = [1.0 / c for c in dl]
-            best = dist[rays].astype(np.float64)
-            best_axis = np.zeros(len(rays), dtype=np.int64)
-            best_b = np.full(len(rays), -1)
-            for b in np.flatnonzero(box_owner == v):
-                c, h = self._veh_box["centre"][b], self._veh_box["half"][b]
-                t_near = np.full(len(rays), -np.inf)
-                t_far = np.full(len(rays), np.inf)
-                axis = np.zeros(len(rays), dtype=np.int64)
-                with np.errstate(invalid="ignore"):
-                    for k in range(3):
-                        ta = (c[k] - h[k] - ol[k]) * inv[k]
-                        tb = (c[k] + h[k] - ol[k]) * inv[k]
-                        lo_k, hi_k = np.fmin(ta, tb), np.fmax(ta, tb)
-                        axis = np.where(lo_k > t_near, k, axis)
-                        t_near = np.fmax(t_near, lo_k)
-                        t_far = np.fmin(t_far, hi_k)
-                ok = (t_near <= t_far) & (t_near > 0.0) & (t_near < best)
-                if not ok.any():
-                    continue
-                best = np.where(ok, t_near, best)
-                best_axis = np.where(ok, axis, best_axis)
-                best_b = np.where(ok, b, best_b)
-            won = np.flatnonzero(best_b >= 0)
-            if len(won) == 0:
-                continue
-            r = rays[won]
-            ax = best_axis[won]
-            sgn = -np.sign(np.choose(ax, [dl[0][won], dl[1][won], dl[2][won]]))
-            cw, sw = cx_[won], cy_[won]
-            nrm = np.zeros((len(won), 3))
-            nrm[:, 0] = np.where(ax == 0, cw, np.where(ax == 1, -sw, 0.0))
-            nrm[:, 1] = np.where(ax == 0, sw, np.where(ax == 1, cw, 0.0))
-            nrm[:, 2] = np.where(ax == 2, 1.0, 0.0)
-            dist[r] = best[won].astype(np.float32)
-            normal[r] = (sgn[:, None] * nrm).astype(np.float32)
-            refl[r] = self._veh_box["refl"][best_b[won]]
-            label[r] = Label.VEHICLE
-            material[r] = self._veh_box["material"][best_b[won]]
-            dynamic[r] = True
-
-    # ------------------------------------------------------------------------- info
     def summary(self) -> dict:
         return {
             "kind": self.config.kind,

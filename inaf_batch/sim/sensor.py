@@ -85,7 +85,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .scene import GLASS, Label, Scene
+from .layout import GLASS, Label
+from .scene import Scene
 from .trajectory import Trajectory
 
 __all__ = ["HDL64_ELEVATIONS_DEG", "Hdl64Config", "SimScan", "beam_directions", "column_times", "laser_range_offsets", "simulate_scan"]

@@ -54,6 +54,7 @@ def test_a_loop_the_odometry_drifted_12_m_from_is_still_verified():
     assert np.linalg.norm(result.relative[:3, 3] - truth[:3, 3]) < 0.05
 
 
+@pytest.mark.slow
 def test_loop_is_found_verified_and_closed_and_backend_reruns_alone(loop_drive, tmp_path):
     cache = tmp_path / "cache"
     first = inaf_batch.run(loop_drive, pipeline="icp_lc", out=tmp_path / "run", cache_dir=cache)

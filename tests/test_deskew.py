@@ -89,6 +89,7 @@ def _ate(path, tmp, deskewed: bool) -> float:
     return json.loads((tmp / name / "metrics.json").read_text())["ate_rmse_m"]
 
 
+@pytest.mark.slow
 def test_deskewing_lowers_the_drift(drive_from_standstill, tmp_path):
     on = _ate(drive_from_standstill, tmp_path, True)
     off = _ate(drive_from_standstill, tmp_path, False)

@@ -98,6 +98,7 @@ def baseline(tmp_path_factory):
     return drive, out, cache
 
 
+@pytest.mark.slow
 def test_killed_runs_resume_to_identical_outputs(baseline, tmp_path):
     drive, out_a, _ = baseline
     out, cache = tmp_path / "out_b", tmp_path / "cache_b"
@@ -138,6 +139,7 @@ def test_a_damaged_entry_is_recomputed_to_the_same_outputs(baseline, tmp_path):
     assert cli("cache", "verify", "--cache-dir", cache).returncode == 0
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_the_stages_running_side_by_side(tmp_path):
     """SIGINT while ingest, icp_qe, range_image and dl_pe are computed at once: every stage thread
     stops, the run exits 130 with one line, leaves no temporary entry, and a second run ends

@@ -22,6 +22,7 @@ from inaf_batch.train.trainer import TrainConfig
 
 FRAMES = 48
 WINDOW = 4
+pytestmark = pytest.mark.slow  # the module trains on simulated drives: its fixtures take a minute
 
 
 @pytest.fixture(scope="module")

@@ -169,6 +169,7 @@ def _tables(cache, result):
     return {r.name: (cache / r.name / r.key / "table.parquet").read_bytes() for r in result.records}
 
 
+@pytest.mark.slow
 def test_stages_side_by_side_write_the_bytes_of_one_stage_at_a_time(kitti_copy, tmp_path):
     """inaf computes ingest, icp_qe, range_image and dl_pe as one task (the last three reading
     their upstream's row groups as they come), then loops beside map_scans; a run that computes

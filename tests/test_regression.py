@@ -89,6 +89,7 @@ def _metrics(document: dict, sequence: str) -> dict:
     return {k: document["sequences"][sequence][k] for k in (*GATED, "rpe_trans_m", "rpe_rot_deg", "segments", "frames")}
 
 
+@pytest.mark.slow
 def test_ray_run_writes_the_report(world, ray_run):
     document = ray_run["document"]
     assert document["executor"]["kind"] == "ray" and document["executor"]["address"] == world["address"]
@@ -144,6 +145,7 @@ def test_a_broken_sequence_is_reported_and_the_others_finish(world, ray_run):
     assert "baseline NOT updated" in done.stdout
 
 
+@pytest.mark.slow
 def test_local_pool_gives_ray_s_metrics_and_update_baseline_writes_a_passing_baseline(world, ray_run):
     out, cache, baseline = world["base"] / "local", world["base"] / "cache-local", world["base"] / "baselines" / "icp.json"
     done = regress_here("--kitti-root", world["root"], "--sequences", "01", "--out", out, "--cache-dir", cache,
@@ -160,6 +162,7 @@ def test_local_pool_gives_ray_s_metrics_and_update_baseline_writes_a_passing_bas
     assert "Gate: PASSED" in (world["base"] / "local-again" / "regression.md").read_text()
 
 
+@pytest.mark.slow
 def test_ray_by_address_passes_against_its_own_output(world, ray_run):
     out = world["base"] / "ray-again"
     done = regress("--kitti-root", world["root"], "--sequences", "01,04", "--out", out, "--cache-dir", ray_run["cache"],

@@ -284,6 +284,7 @@ def _box_distance(points_local: np.ndarray, centre: np.ndarray, half: np.ndarray
     return np.linalg.norm(np.maximum(q, 0.0), axis=1)
 
 
+@pytest.mark.slow
 def test_moving_vehicles_move():
     sensor = dataclasses.replace(NOISE_FREE, glass_behind=0.0)  # every return on a vehicle surface
     drive = SimulatedDrive(DriveConfig(trajectory="kitti:07", frames=(100, 140), seed=3, scene=SceneConfig(traffic=8.0), sensor=sensor))

@@ -82,6 +82,7 @@ def test_bad_arguments_exit_2(tmp_path, args, message):
     assert done.returncode == 2 and message in done.stderr and "Traceback" not in done.stderr
 
 
+@pytest.mark.slow
 def test_demo_simulates_writes_mcap_and_reports(tmp_path):
     done = cli("demo", "--frames", "25", "--out", tmp_path / "demo", "--cache-dir", tmp_path / "cache")
     assert done.returncode == 0, done.stderr

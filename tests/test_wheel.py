@@ -50,6 +50,7 @@ def test_the_wheel_carries_its_data(installed):
     assert (package / "data" / "kitti_gt_poses" / "09.txt").is_file()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("pipeline", ["icp", "inaf"])
 def test_the_installed_wheel_runs_outside_the_repository(installed, kitti_copy, tmp_path, pipeline):
     root = kitti_copy(6)

@@ -15,7 +15,7 @@ from inaf_batch.engine.cache import CacheEntry
 from inaf_batch.engine.tables import fixed_values, poses_column
 from inaf_batch.errors import ConfigError
 
-if TYPE_CHECKING:  # the module imports torch: loaded only when a reader needs it
+if TYPE_CHECKING:  # the module builds scipy KD-trees: loaded only when a reader needs it
     from inaf_batch.registration.alignment import Correspondences
 
 FEEDBACK_BATCH = 32  # scans of correspondences read at once (about 0.8 MB)

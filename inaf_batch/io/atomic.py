@@ -44,8 +44,8 @@ def atomic_path(path: str | os.PathLike[str], durable: bool = False) -> Iterator
             tmp.unlink()
 
 
-def write_text(path: str | os.PathLike[str], text: str) -> None:
-    with atomic_path(path) as tmp:
+def write_text(path: str | os.PathLike[str], text: str, durable: bool = False) -> None:
+    with atomic_path(path, durable) as tmp:
         tmp.write_text(text)
 
 

@@ -37,6 +37,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Subset
 
 from inaf_batch.errors import ConfigError, InafError
+from inaf_batch.io import atomic
 from inaf_batch.io.atomic import atomic_path
 
 SPLIT_FILE = "split.json"
@@ -188,7 +189,7 @@ def _load_or_make_split(out_dir: Path, n: int, config: TrainConfig, reuse: bool,
         "train": train.tolist(),
         "val": val.tolist(),
     }
-    _atomic_write_text(path, json.dumps(payload) + "\n")
+    atomic.write_text(path, json.dumps(payload) + "\n", durable=True)
     return train, val
 
 
@@ -208,17 +209,12 @@ def _given_split(path: Path, n: int, given: tuple[np.ndarray, np.ndarray]) -> tu
     problem = _split_problem(train, val, n)
     if problem:
         raise ValueError(f"the given split {problem} ({n} samples)")
-    _atomic_write_text(path, json.dumps({"n": n, "given": True, "train": train.tolist(), "val": val.tolist()}) + "\n")
+    atomic.write_text(path, json.dumps({"n": n, "given": True, "train": train.tolist(), "val": val.tolist()}) + "\n", durable=True)
     return train, val
 
 
 # --------------------------------------------------------------------------------------------
 # atomic writes
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    with atomic_path(path, durable=True) as tmp:
-        tmp.write_text(text)
 
 
 def _atomic_torch_save(obj: Any, path: Path) -> None:
@@ -575,7 +571,7 @@ def _write_history(
         "stopped_early": stopped_early,
         "history": history,
     }
-    _atomic_write_text(out_dir / HISTORY_FILE, json.dumps(payload, indent=1, default=str) + "\n")
+    atomic.write_text(out_dir / HISTORY_FILE, json.dumps(payload, indent=1, default=str) + "\n", durable=True)
 
 
 def _title(describe: dict[str, Any] | None) -> str:

@@ -21,11 +21,11 @@ import torch
 from torch.utils.data import Dataset
 
 from inaf_batch.errors import ConfigError
+from inaf_batch.io import atomic
 from inaf_batch.train.trainer import (
     TrainConfig,
     TrainingDiverged,
     TrainingError,
-    _atomic_write_text,
     train,
 )
 
@@ -94,7 +94,7 @@ def _trial_rows(study: Any, out_dir: Path) -> list[dict[str, Any]]:
 
 
 def _write_reports(out_dir: Path, rows: list[dict[str, Any]], meta: dict[str, Any]) -> None:
-    _atomic_write_text(out_dir / TUNE_JSON, json.dumps({**meta, "trials": rows}, indent=1) + "\n")
+    atomic.write_text(out_dir / TUNE_JSON, json.dumps({**meta, "trials": rows}, indent=1) + "\n", durable=True)
 
     def key(row: dict[str, Any]) -> tuple:
         value = row["value"] if row["value"] is not None else row["best_reported"]
@@ -116,7 +116,7 @@ def _write_reports(out_dir: Path, rows: list[dict[str, Any]], meta: dict[str, An
             f"| {p.get('batch_size', '')} | {'' if lr is None else f'{lr:.3g}'} | {p.get('depth', '')} "
             f"| {p.get('activation', '')} |"
         )
-    _atomic_write_text(out_dir / TUNE_MD, "\n".join(lines) + "\n")
+    atomic.write_text(out_dir / TUNE_MD, "\n".join(lines) + "\n", durable=True)
 
 
 def _fmt(value: float | None) -> str:

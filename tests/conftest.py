@@ -1,9 +1,16 @@
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
 import pytest
+
+# The suite runs on pytest-xdist, one worker a core (scripts/test.sh): a worker, and the runs it
+# starts, take one thread for torch and OpenMP, or two workers' four threads fight over two cores.
+# Read when torch starts, so set before any test module imports it.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 DATA = Path(__file__).parent / "data"
 REAL_KITTI = DATA / "kitti_real_00_f01-10"
@@ -32,3 +39,10 @@ def kitti_copy(tmp_path: Path):
         return copy_real_kitti(tmp_path / f"kitti{next(made)}", n)
 
     return make
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The files with slow tests first: xdist hands out whole files in this order, so the long ones
+    start at once and the short ones fill in the end, rather than one long file finishing alone."""
+    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.path not in slow_files)  # stable: each file's own order is kept

@@ -19,12 +19,16 @@ from inaf_batch.sources.kitti import read_bin
 from tests.conftest import REAL_KITTI
 
 
+LOOP_FRAMES = 200
+
+
 @pytest.fixture(scope="module")
 def loop_drive(tmp_path_factory):
     """The demo's loop as MCAP with per-point times, so that every stage reading scans deskews them;
-    1,000 columns a turn instead of 2,000, twice as fast and enough for ICP and Scan Context."""
-    return simulate("loop", tmp_path_factory.mktemp("loop"), frames="0:300", fmt="mcap", seed=4,
-                    sensor=Hdl64Config(azimuth_steps=1000)).input_path
+    200 frames and 500 columns a turn (not 300 and 2,000): the loop is still found, verified and
+    closed, in half the time."""
+    return simulate("loop", tmp_path_factory.mktemp("loop"), frames=f"0:{LOOP_FRAMES}", fmt="mcap", seed=4,
+                    sensor=Hdl64Config(azimuth_steps=500)).input_path
 
 
 def test_scan_context_yaw_seeds_the_verification(tmp_path):
@@ -68,7 +72,7 @@ def test_loop_is_found_verified_and_closed_and_backend_reruns_alone(loop_drive, 
     keys = {r.name: r.key for r in first.records}
     loops = store.lookup("loops", keys["loops"]).read_table().to_pydict()
     verified = [(q, m) for q, m, ok in zip(loops["query"], loops["match"], loops["verified"]) if ok]
-    assert any(q >= 280 and m <= 10 for q, m in verified)  # the end revisits the start
+    assert any(q >= LOOP_FRAMES - 20 and m <= 10 for q, m in verified)  # the end revisits the start
     backend = store.lookup("backend", keys["backend"]).meta
     assert backend["final_error"] < backend["initial_error"]
 
@@ -85,7 +89,7 @@ def test_loop_is_found_verified_and_closed_and_backend_reruns_alone(loop_drive, 
 
     with AnyReader([tmp_path / "run" / "result.mcap"]) as reader:
         counts = {name: info.msgcount for name, info in reader.topics.items()}
-        assert counts["/inaf/optimized"] == counts["/inaf/odometry"] == counts["/tf"] == 300 and counts["/inaf/map"] == 1
+        assert counts["/inaf/optimized"] == counts["/inaf/odometry"] == counts["/tf"] == LOOP_FRAMES and counts["/inaf/map"] == 1
         connection = next(c for c in reader.connections if c.topic == "/inaf/map")
         _, _, raw = next(reader.messages(connections=[connection]))
         cloud = reader.deserialize(raw, connection.msgtype)
@@ -98,7 +102,7 @@ def test_loop_is_found_verified_and_closed_and_backend_reruns_alone(loop_drive, 
     assert again.metrics["loops_accepted"] == 0
     final = np.loadtxt(tmp_path / "rerun" / "trajectory_kitti.txt")
     assert json.loads((tmp_path / "rerun" / "metrics.json").read_text())["ate_rmse_m"] == pytest.approx(metrics["odometry_ate_rmse_m"], rel=1e-6)
-    assert final.shape == (300, 12)
+    assert final.shape == (LOOP_FRAMES, 12)
 
 
 def test_voxel_map_keeps_the_first_point_of_each_voxel_across_merges():

@@ -15,6 +15,7 @@ import torch
 import inaf_batch
 from inaf_batch.errors import ConfigError, InputError
 from inaf_batch.nn.bundle import LearnedOdometry, load_learned
+from inaf_batch.sim.sensor import Hdl64Config
 from inaf_batch.simulate import simulate
 from inaf_batch.engine.tables import poses_column
 from inaf_batch.train.odometry import RecipeConfig, build_model, load_drive, model_config, parse_sequences, train_pipeline
@@ -22,6 +23,7 @@ from inaf_batch.train.trainer import TrainConfig
 
 FRAMES = 48
 WINDOW = 4
+SENSOR = Hdl64Config(azimuth_steps=1000)  # half the HDL-64's columns: half the simulation and ICP, the same 64 x 360 images
 pytestmark = pytest.mark.slow  # the module trains on simulated drives: its fixtures take a minute
 
 
@@ -29,7 +31,7 @@ pytestmark = pytest.mark.slow  # the module trains on simulated drives: its fixt
 def drive_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("sim")
     for sequence, seed in (("00", 1), ("01", 2)):
-        simulate("kitti:07", root, frames=f"0:{FRAMES}", fmt="kitti", seed=seed, sequence=sequence)
+        simulate("kitti:07", root, frames=f"0:{FRAMES}", fmt="kitti", seed=seed, sequence=sequence, sensor=SENSOR)
     return root
 
 
@@ -42,7 +44,7 @@ def cache(tmp_path_factory):
 def trained(drive_root, cache, tmp_path_factory):
     """dl_pe then direct, a few epochs each on both short drives."""
     out = tmp_path_factory.mktemp("train")
-    config = TrainConfig(batch_size=4, max_epochs=4, patience=10, learning_rate=3e-4)
+    config = TrainConfig(batch_size=4, max_epochs=3, patience=10, learning_rate=3e-4)
     recipe = RecipeConfig(window=WINDOW)
     dl = train_pipeline("dl_pe", drive_root, ["00", "01"], out / "dl_pe", cache_dir=cache, train_config=config, recipe_config=recipe, progress=False)
     direct = train_pipeline("direct", drive_root, ["00", "01"], out / "direct", cache_dir=cache, train_config=config, recipe_config=recipe,

@@ -84,12 +84,12 @@ def test_bad_arguments_exit_2(tmp_path, args, message):
 
 @pytest.mark.slow
 def test_demo_simulates_writes_mcap_and_reports(tmp_path):
-    done = cli("demo", "--frames", "25", "--out", tmp_path / "demo", "--cache-dir", tmp_path / "cache")
+    done = cli("demo", "--frames", "10", "--out", tmp_path / "demo", "--cache-dir", tmp_path / "cache")
     assert done.returncode == 0, done.stderr
     assert (tmp_path / "demo/drive/loop.mcap").is_file()
     assert "outputs in" in done.stdout and "ATE RMSE" in done.stdout
     manifest = json.loads((tmp_path / "demo/run/manifest.json").read_text())
-    assert manifest["frames"] == 25 and manifest["gt_topic"] == "/ground_truth/pose"
+    assert manifest["frames"] == 10 and manifest["gt_topic"] == "/ground_truth/pose"
 
 
 @pytest.mark.parametrize("fmt, out", [("mcap", "drive.mcap"), ("bag1", "logs/night.bag")])

@@ -11,9 +11,6 @@ from pathlib import Path
 from typing import Any
 
 from inaf_batch.errors import InputError
-from inaf_batch.io.kitti_drive import write_kitti
-from inaf_batch.io.ros_logs import write_bag1, write_bag2, write_mcap
-from inaf_batch.sim.drive import DriveConfig, SimulatedDrive
 from inaf_batch.sim.layout import SCENE_KINDS, SEMANTIC_KITTI, SceneConfig
 from inaf_batch.sim.sensor import Hdl64Config
 from inaf_batch.sim.trajectory import KITTI_TR, PRESETS
@@ -80,6 +77,11 @@ def simulate(
     scene_kind = scene or _default_scene(trajectory)
     if scene_kind not in SCENE_KINDS:
         raise InputError("--scene", f"'{scene_kind}' is not one of {', '.join(SCENE_KINDS)}")
+    # only now the simulator (Open3D) and the writers: a bad argument is refused at once
+    from inaf_batch.io.kitti_drive import write_kitti
+    from inaf_batch.io.ros_logs import write_bag1, write_bag2, write_mcap
+    from inaf_batch.sim.drive import DriveConfig, SimulatedDrive
+
     config = DriveConfig(
         trajectory=trajectory,
         frames=(selection.start or 0, selection.stop),

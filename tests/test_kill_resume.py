@@ -19,6 +19,7 @@ from pathlib import Path
 
 import pytest
 
+import inaf_batch
 from inaf_batch.engine.cache import CacheStore
 
 from .faults import cli, command, copy_drive, environment, outputs
@@ -164,5 +165,6 @@ def test_ctrl_c_stops_the_stages_running_side_by_side(tmp_path):
     assert process.returncode == 130 and stderr.splitlines()[-1].endswith("interrupted; finished stages stay cached"), stderr
     assert not list(CacheStore(tmp_path / "cache").leftovers())
     assert cli(*args, "--out", tmp_path / "out").returncode == 0
-    assert cli(*args[:-1], tmp_path / "cache_b", "--out", tmp_path / "out_b").returncode == 0
+    # the run never interrupted, in this process: the console script is the one above
+    inaf_batch.run(drive, sequence="00", pipeline="inaf", out=tmp_path / "out_b", cache_dir=tmp_path / "cache_b")
     assert outputs(tmp_path / "out") == outputs(tmp_path / "out_b")

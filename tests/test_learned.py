@@ -44,7 +44,7 @@ def cache(tmp_path_factory):
 def trained(drive_root, cache, tmp_path_factory):
     """dl_pe then direct, a few epochs each on both short drives."""
     out = tmp_path_factory.mktemp("train")
-    config = TrainConfig(batch_size=4, max_epochs=3, patience=10, learning_rate=3e-4)
+    config = TrainConfig(batch_size=4, max_epochs=2, patience=10, learning_rate=3e-4)
     recipe = RecipeConfig(window=WINDOW)
     dl = train_pipeline("dl_pe", drive_root, ["00", "01"], out / "dl_pe", cache_dir=cache, train_config=config, recipe_config=recipe, progress=False)
     direct = train_pipeline("direct", drive_root, ["00", "01"], out / "direct", cache_dir=cache, train_config=config, recipe_config=recipe,

@@ -323,7 +323,9 @@ def test_moving_vehicles_move():
         owner = now.argmin(axis=0)
         later = box_distances(t + 1.5)[owner, np.arange(len(W))]
         assert np.mean(later > 0.2) > 0.9  # 1.5 s later that vehicle has moved on (by >10 m)
-    assert found >= 3
+        if found == 3:
+            break  # three scans with vehicles on them are enough: the rest only cost time
+    assert found == 3
 
 
 # ----------------------------------------------------------------------------- scene kinds

@@ -82,12 +82,15 @@ the sizes KITTI's scans show, fixed for the sensor (the same in every drive and 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .layout import GLASS, Label
-from .scene import Scene
-from .trajectory import Trajectory
+
+if TYPE_CHECKING:  # the sensor's config is read by light modules (the CLI's checks): no Open3D for it
+    from .scene import Scene
+    from .trajectory import Trajectory
 
 __all__ = ["HDL64_ELEVATIONS_DEG", "Hdl64Config", "SimScan", "beam_directions", "column_times", "laser_range_offsets", "simulate_scan"]
 

@@ -21,7 +21,8 @@ from inaf_batch.engine.tables import poses_column
 from inaf_batch.train.odometry import RecipeConfig, build_model, load_drive, model_config, parse_sequences, train_pipeline
 from inaf_batch.train.trainer import TrainConfig
 
-FRAMES = 48
+FRAMES = 32
+START = 20  # kitti:07 stands still until about frame 20: the drives start moving
 WINDOW = 4
 SENSOR = Hdl64Config(azimuth_steps=1000)  # half the HDL-64's columns: half the simulation and ICP, the same 64 x 360 images
 pytestmark = pytest.mark.slow  # the module trains on simulated drives: its fixtures take a minute
@@ -31,7 +32,7 @@ pytestmark = pytest.mark.slow  # the module trains on simulated drives: its fixt
 def drive_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("sim")
     for sequence, seed in (("00", 1), ("01", 2)):
-        simulate("kitti:07", root, frames=f"0:{FRAMES}", fmt="kitti", seed=seed, sequence=sequence, sensor=SENSOR)
+        simulate("kitti:07", root, frames=f"{START}:{START + FRAMES}", fmt="kitti", seed=seed, sequence=sequence, sensor=SENSOR)
     return root
 
 

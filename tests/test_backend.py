@@ -25,10 +25,10 @@ LOOP_FRAMES = 200
 @pytest.fixture(scope="module")
 def loop_drive(tmp_path_factory):
     """The demo's loop as MCAP with per-point times, so that every stage reading scans deskews them;
-    200 frames and 500 columns a turn (not 300 and 2,000): the loop is still found, verified and
+    200 frames and 360 columns a turn (not 300 and 2,000): the loop is still found, verified and
     closed, in half the time."""
     return simulate("loop", tmp_path_factory.mktemp("loop"), frames=f"0:{LOOP_FRAMES}", fmt="mcap", seed=4,
-                    sensor=Hdl64Config(azimuth_steps=500)).input_path
+                    sensor=Hdl64Config(azimuth_steps=360)).input_path
 
 
 def test_scan_context_yaw_seeds_the_verification(tmp_path):

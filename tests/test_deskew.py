@@ -80,7 +80,7 @@ def test_a_drive_that_starts_at_speed_registers_its_first_frames():
 def drive_from_standstill(tmp_path_factory):
     """KITTI 07's start (standstill, then up to about 8 m/s), simulated with per-point times; 60
     frames and 1,000 columns a turn show the drift as well as 120 frames of 2,000 (0.26 of it
-    left with deskewing, against 0.29) in a third of the time."""
+    left with deskewing, against 0.29) in less than half the time."""
     out = tmp_path_factory.mktemp("drive")
     return simulate("kitti:07", out, frames="0:60", fmt="mcap", seed=0, sensor=Hdl64Config(azimuth_steps=1000)).path
 

@@ -277,7 +277,22 @@ def run(
     if selection.only is not None:
         index = [p.stage.name for p in planned].index(selection.only)
         upstream_only = {p.stage.name for p in planned[:index]}
-    return _Runner(visit, forced, upstream_only, selection, lanes or default_lanes(), source, store, progress, on_stage).run()
+    with one_blas_thread():
+        return _Runner(visit, forced, upstream_only, selection, lanes or default_lanes(), source, store, progress, on_stage).run()
+
+
+@contextlib.contextmanager
+def one_blas_thread() -> Iterator[None]:
+    """numpy's and scipy's OpenBLAS on one thread while the stages run: the lanes are the run's
+    parallelism, a stage a core, and a BLAS call's own threads only wait, spinning, for cores the
+    other stages hold. On 2 cores and 500 simulated frames, two BLAS threads made the fusion stage
+    take 9.5 s instead of 6.8 s and ICP 35.7 s instead of 31.8 s. The caller's limits come back
+    after the run."""
+    import scipy.spatial  # noqa: F401 - loads scipy's OpenBLAS, so that the limit reaches it too
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
 
 
 class Interrupted(BaseException):
@@ -300,9 +315,9 @@ class _Runner:
     range_image and dl_pe run as one task, so the learned branch is computed beside ICP. With one
     lane, a streaming stage starts with its first reader only (a pair), and nothing runs beside it.
 
-    Stages are pure functions of their inputs, so running them at once changes no byte (the
-    fusion stage, the one that changes torch's thread count, runs after every other torch stage it
-    could meet: it reads dl_pe). After a failure no task starts; the running ones end, and what
+    Stages are pure functions of their inputs, so running them at once changes no byte (the two
+    torch stages, which set torch's process-wide thread count while they run, never meet: fusion
+    reads dl_pe). After a failure no task starts; the running ones end, and what
     they compute is committed. On Ctrl-C the running stages stop at their next scan."""
 
     def __init__(self, visit: list[PlannedStage], forced: set[str], upstream_only: set[str], selection: Selection, lanes: int,

@@ -8,8 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-from collections.abc import Iterable, Iterator
-from contextlib import contextmanager
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,6 +23,7 @@ from inaf_batch.nn.range_flow import Projection, RangeFlowEncoder
 from inaf_batch.nn.adapt import AdaptResult, OnlineAdapter
 from inaf_batch.nn.fusion import InafFusion
 from inaf_batch.nn.model import ModelConfig, NetOutput, OdometryNet, build_range_encoder
+from inaf_batch.nn.threads import one_torch_thread
 
 
 @dataclass
@@ -176,21 +176,6 @@ def predict_adapting(model: LearnedOdometry, icp_features: Any, dl_features: Any
     return prediction, summary
 
 
-@contextmanager
-def _one_thread() -> Iterator[None]:
-    """For the forward passes: one pair's tiny tensors gain nothing from a second thread, and on a
-    busy machine each of oneDNN's parallel regions (the LSTM's) waits for it, 10 to 20 times the
-    CPU time on 2 shared cores. The forward gives the same bits on any number of threads; the
-    LSTM's backward does not (its input gradient changes in the last bits from 1 thread to 2), so
-    the adapter's gradients run on the caller's threads, as they always did."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
 @dataclass(frozen=True)
 class _Pair:
     """One pair's inputs to the gate and what follows it, as tensors: none depends on the gate,
@@ -208,7 +193,7 @@ class _Pair:
 
         row = lambda a, dtype: torch.as_tensor(np.array(a[t : t + 1]), dtype=dtype).unsqueeze(0)  # noqa: E731
         icp, dl, pair_base = row(icp_features, torch.float32), row(dl_features, torch.float32), row(base, torch.float64)
-        with torch.no_grad(), _one_thread():
+        with torch.no_grad(), one_torch_thread():
             theta_icp, theta_dl = model.net.branch_features(icp, dl)
             normalized = model.net.fusion.prepare_errors(theta_icp, theta_dl, row(errors, torch.float32))
             quality = model.net.quality(icp, theta_dl) if model.config.motion_gate else None
@@ -219,7 +204,7 @@ class _Pair:
 
     def predict(self, model: LearnedOdometry, state: Any) -> NetOutput:
         """``model.net``'s output for this pair with the current gate: the same operations from the gate on."""
-        with _one_thread():
+        with one_torch_thread():
             fused = model.net.fusion.fuse(self.theta_icp, self.theta_dl, self.errors, self.motion)
             return model.net.head_output(fused, self.base, state)
 
@@ -235,7 +220,7 @@ def _adapt_pair(model: LearnedOdometry, adapter: OnlineAdapter, pair: _Pair, sta
     def energy() -> torch.Tensor:
         out = pair.predict(model, state)
         seen.append((_detached(out), model.net.fusion.last_gate))
-        with _one_thread():  # ~10k correspondences: a second thread made each product 5-10x slower
+        with one_torch_thread():  # ~10k correspondences: a second thread made each product 5-10x slower
             return alignment_energy_torch(alignment_errors_torch(out.relative[0, 0], fixed))
 
     result = adapter.adapt(energy, overlap)

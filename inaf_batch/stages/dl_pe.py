@@ -65,6 +65,7 @@ def compute(ctx: StageContext) -> None:
 
     from inaf_batch.geometry.range_image import stack_pair
     from inaf_batch.nn.range_flow import RangeFlowEncoder
+    from inaf_batch.nn.threads import one_torch_thread
 
     model = load_model(ctx.config.weights)
     images = ctx.inputs["range_image"]
@@ -80,7 +81,7 @@ def compute(ctx: StageContext) -> None:
         encoder describes each image once a call."""
         if len(pending) < 2:
             return
-        with torch.inference_mode():
+        with torch.inference_mode(), one_torch_thread():  # beside ICP's thread, and the same bits on any machine (nn.threads)
             if flow:
                 out = model.encoder.sequence(torch.from_numpy(np.stack(pending)))
                 theta = out.theta

@@ -52,6 +52,7 @@ def _needed(ctx: StageContext, name: str, why: str) -> CacheEntry:
 
 def compute(ctx: StageContext) -> None:
     from inaf_batch.nn.bundle import predict_adapting, predict_sequence
+    from inaf_batch.nn.threads import one_torch_thread
 
     model = load_model(ctx.config.weights)
     config = model.config
@@ -75,13 +76,14 @@ def compute(ctx: StageContext) -> None:
         alignment = _needed(ctx, "alignment", "INAF gates on the alignment errors")
         errors = alignment_errors(alignment, frames)
     inputs = (None if icp is None else icp[pairs], None if dl is None else dl[pairs], None if base is None else base[pairs])
-    if alignment is not None and ctx.config.adapt:
-        # streamed alongside the pairs, a bar over them (and where a Ctrl-C stops the stage)
-        feedback = ctx.progress(itertools.islice(iter_feedback(alignment), 1, None), n - 1, "fusion")
-        prediction, adaptation = predict_adapting(model, *inputs, errors[pairs], feedback, _adapt_config(ctx.config))
-        ctx.output.meta["adaptation"] = adaptation
-    else:
-        prediction = predict_sequence(model, *inputs, errors=None if errors is None else errors[pairs])
+    with one_torch_thread():  # beside ICP's thread, and the same bits on any machine (nn.threads)
+        if alignment is not None and ctx.config.adapt:
+            # streamed alongside the pairs, a bar over them (and where a Ctrl-C stops the stage)
+            feedback = ctx.progress(itertools.islice(iter_feedback(alignment), 1, None), n - 1, "fusion")
+            prediction, adaptation = predict_adapting(model, *inputs, errors[pairs], feedback, _adapt_config(ctx.config))
+            ctx.output.meta["adaptation"] = adaptation
+        else:
+            prediction = predict_sequence(model, *inputs, errors=None if errors is None else errors[pairs])
     relative = np.tile(np.eye(4), (n, 1, 1))
     relative[pairs] = prediction.relative
     correction = np.zeros((n, 6))

@@ -43,4 +43,5 @@ $CLI train "${fused[@]}" --pipeline inaf --out "$WORK/inaf" --base-weight 1 --pa
 for name in icp_qe dl_pe direct attention inaf; do
   cp "$WORK/$name/$name.pt" "inaf_batch/weights/$name.pt"
 done
+.venv/bin/python -m inaf_batch.weights   # their digests, which key a run without loading them
 echo "weights in inaf_batch/weights/: $(ls inaf_batch/weights/*.pt | xargs -n1 basename | tr '\n' ' ')"

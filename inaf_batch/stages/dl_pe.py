@@ -43,10 +43,13 @@ def load_model(weights: str):  # noqa: ANN201
 
 
 def encoder_key(config: DlPeConfig) -> str:
-    model = load_model(config.weights)
-    if model.encoder is None:
+    from inaf_batch.weights import resolve, shipped_digests
+
+    known = shipped_digests(resolve(config.weights))
+    digest = known["encoder_digest"] if known is not None else load_model(config.weights).encoder_digest
+    if digest is None:
         raise ConfigError(f"weights '{config.weights}'", "this checkpoint has no DL-PE range-image encoder")
-    return str(model.encoder_digest)
+    return str(digest)
 
 
 def check_images(model, meta: dict, weights: str) -> tuple[int, int, int]:  # noqa: ANN001

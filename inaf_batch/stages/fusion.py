@@ -33,7 +33,10 @@ class FusionConfig:
 
 
 def weights_key(config: FusionConfig) -> str:
-    return load_model(config.weights).sha256
+    from inaf_batch.weights import resolve, shipped_digests
+
+    known = shipped_digests(resolve(config.weights))
+    return known["sha256"] if known is not None else load_model(config.weights).sha256
 
 
 def _adapt_config(config: FusionConfig):  # noqa: ANN202

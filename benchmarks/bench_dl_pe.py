@@ -83,13 +83,13 @@ def real_departure(weights: Path, work: Path) -> dict[str, float]:
     return departure(xyz["dl_pe"], xyz["icp"])
 
 
-def inference(weights: Path, repeat: int) -> dict[str, float]:
-    """ms a pair on 2 threads. The pipeline's cost: the range image, then the `dl_pe` stage's
+def inference(weights: Path, repeat: int, threads: int = 1) -> dict[str, float]:
+    """ms a pair on ``threads`` torch threads (the pipeline's dl_pe stage runs on one). The pipeline's cost: the range image, then the `dl_pe` stage's
     batches (its default of 4 pairs a call, each image described once), then the head. Beside it,
     a stream's latency: one new image's features and its match with the previous one's, alone."""
     from inaf_batch.stages.dl_pe import DlPeConfig
 
-    torch.set_num_threads(2)
+    torch.set_num_threads(threads)
     model = load_learned(weights)
     encoder = model.encoder
     if not isinstance(encoder, RangeFlowEncoder):
@@ -117,6 +117,7 @@ def main() -> None:
     parser.add_argument("--drive", action="append", default=[], help="LABEL=KITTI_ROOT:SEQUENCE (repeatable)")
     parser.add_argument("--weights", type=Path, help="a dl_pe checkpoint [default: the shipped one]")
     parser.add_argument("--repeat", type=int, default=30)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads for the timing [default: 1, as the pipeline runs it]")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     weights = args.weights or resolve("dl_pe")
@@ -127,7 +128,7 @@ def main() -> None:
             root, _, sequence = rest.rpartition(":")
             rows.append(accuracy(label, Path(root), sequence, weights, Path(tmp)))
         real = real_departure(weights, Path(tmp))
-    timing = inference(weights, args.repeat)
+    timing = inference(weights, args.repeat, args.threads)
     lines = ["| drive | `icp` t_err % / r_err | `dl_pe` t_err % / r_err | standing frames | max motion standing |", "|---|---|---|---|---|"]
     for r in rows:
         i, d = r["icp"], r["dl_pe"]
@@ -136,7 +137,7 @@ def main() -> None:
         lines.append(f"| {r['drive']} | {fmt(i)} | {fmt(d)} | {d.get('standing_frames', 0)} | {still} |")
     lines += ["", f"Real KITTI 00, frames 1-10: `dl_pe` departs from `icp` by at most {real['max_departure_m']:.3f} m, "
               f"{real['departure_pct_of_path']:.1f} % of the {real['path_m']:.1f} m path."]
-    lines += ["", f"Inference, 2 threads, median of {args.repeat} (ms a pair):", ""]
+    lines += ["", f"Inference, {args.threads} torch thread(s), median of {args.repeat} (ms a pair):", ""]
     lines += [f"- {name}: {ms:.2f}" for name, ms in timing.items()]
     print("\n".join(lines))
     if args.json:

@@ -38,8 +38,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", type=Path, help="a checkpoint with the image branch [default: the shipped direct.pt]")
     parser.add_argument("--repeat", type=int, default=30)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads [default: 1, as the pipeline's stages run it]")
     args = parser.parse_args()
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     model = load_learned(args.checkpoint or resolve("direct"))
     scans = [read_bin(p) for p in sorted(REAL.glob("*.bin"))]
     config = model.range_image

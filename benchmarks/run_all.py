@@ -1,9 +1,12 @@
 """Every speed, memory and accuracy bar in one command, written to benchmarks/results.md.
 
-    .venv/bin/python benchmarks/run_all.py [--frames 500] [--long 4541] [--work out/bench]
+    .venv/bin/python benchmarks/run_all.py [--frames 500] [--long 4541] [--work out/bench] [--repeat 3]
 
 1. Accuracy and throughput: the `icp` and `inaf` pipelines and KISS-ICP on the same scans - the
-   real KITTI 00 frames in tests/data and simulated KITTI 09 and 10 (seed 2, frames 0:--frames).
+   real KITTI 00 frames in tests/data and simulated KITTI 09 and 10 (seed 2, frames 0:--frames),
+   each drive's three methods --repeat times in turn, the run of median time shown: a shared
+   machine's speed drifts (on the 2-core machine of results.md, by up to 1.7x within minutes), and
+   taking turns lets a slow spell hit every method alike.
 2. Memory against sequence length: `inaf` (the default pipeline, loop closure and map included) on
    500, 1,500 and --long frames of a simulated KITTI 00 (seed 7), KISS-ICP beside it on the
    shorter two.
@@ -47,6 +50,11 @@ class Measured:
     @property
     def fps(self) -> float:
         return self.frames / self.seconds
+
+
+def median_run(runs: list[Measured]) -> Measured:
+    """The run of median wall time (of an even count, the faster of the middle two)."""
+    return sorted(runs, key=lambda m: m.seconds)[(len(runs) - 1) // 2]
 
 
 def measure(command: list[str]) -> tuple[float, float]:
@@ -180,12 +188,14 @@ def stage_table(runs: list[tuple[str, Measured]]) -> list[str]:
 
 
 def write_results(path: Path, args: argparse.Namespace, accuracy: list[tuple[str, str, Measured]],
-                  memory: list[tuple[str, Measured]], rerun: tuple[Measured, float], started: float) -> None:
+                  memory: list[tuple[str, Measured]], rerun: tuple[Measured, float], started: float,
+                  tries: dict[tuple[str, str], list[Measured]]) -> None:
     lines = ["# Benchmark results", "",
              f"Written by `{shlex.join(['benchmarks/run_all.py', *sys.argv[1:]])}` on {time.strftime('%Y-%m-%d')} "
              f"in {(time.perf_counter() - started) / 60:.0f} minutes.", "",
              f"Machine: {machine()}.", "",
-             "Every figure is one process run from start to exit with its own empty cache: frames/s is frames over the "
+             f"Every figure is one process run from start to exit with its own empty cache (in the first table, the run of "
+             f"median time of {max(1, args.repeat)} taking turns with the other methods on the drive): frames/s is frames over the "
              "wall time (startup, reading, caching and writing the outputs included), peak memory the kernel's peak "
              "resident set of that process. KISS-ICP 1.3.0 runs with its KITTI settings (1 m voxels, 100 m range) from "
              "reading the .bin files to its poses. Accuracy: KITTI's t_err (%) and r_err (deg/100 m) over all segments, "
@@ -197,6 +207,8 @@ def write_results(path: Path, args: argparse.Namespace, accuracy: list[tuple[str
     for drive, method, m in accuracy:
         lines.append(f"| {drive} | {method} | {m.frames} | {m.fps:.2f} | {m.fps / kiss_fps[drive]:.2f} | {_f(m.metrics.get('wall_fps'), 2)} | {m.peak_rss_mb:.0f} | "
                      f"{_f(m.metrics.get('t_err_pct'))} | {_f(m.metrics.get('r_err_deg_per_100m'))} | {_f(m.metrics.get('ate_rmse_m'))} |")
+    lines += ["", "Each run's frames/s, in the order they ran: " + "; ".join(
+        f"{drive.split(',')[0]} {method} " + ", ".join(f"{m.fps:.2f}" for m in runs) for (drive, method), runs in tries.items()) + "."]
     lines += ["", "The real KITTI frames are ten: too short for a KITTI segment (t_err needs 100 m), so only ATE is defined, and "
               "too few for a rate: the process's start (imports, planning, plots) outweighs them. \"Stages only\" is the run's "
               "own clock (frames over the stages' wall time, without the process's start and the export: metrics.json's `wall_fps`).", "",
@@ -243,6 +255,7 @@ def main() -> None:
     parser.add_argument("--long", type=int, default=4541, help="frames of the longest memory run (KITTI 00 has 4,541)")
     parser.add_argument("--work", type=Path, default=REPO / "out/bench", help="simulated drives, runs and caches")
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks/results.md")
+    parser.add_argument("--repeat", type=int, default=3, help="runs of each method on each drive of part 1, in turn; the median shown")
     args = parser.parse_args()
     started = time.perf_counter()
     args.work.mkdir(parents=True, exist_ok=True)
@@ -252,13 +265,17 @@ def main() -> None:
     for trajectory in ("kitti:09", "kitti:10"):
         root, sequence = simulated(args.work, trajectory, args.frames, seed=2)
         drives.append((f"simulated KITTI {sequence}, 0:{args.frames}", root, sequence, args.frames))
+    tries: dict[tuple[str, str], list[Measured]] = {}
     for drive, root, sequence, frames in drives:
-        for method, run in (("KISS-ICP", lambda: run_kiss(root, sequence, args.work, frames)),
-                            ("icp", lambda: run_pipeline(root, sequence, "icp", args.work, frames)),
-                            ("inaf", lambda: run_pipeline(root, sequence, "inaf", args.work, frames))):
-            measured = run()
-            accuracy.append((drive, method, measured))
-            print(f"{drive:32} {method:9} {measured.fps:6.2f} frames/s  {measured.peak_rss_mb:6.0f} MiB", flush=True)
+        methods = (("KISS-ICP", lambda: run_kiss(root, sequence, args.work, frames)),
+                   ("icp", lambda: run_pipeline(root, sequence, "icp", args.work, frames)),
+                   ("inaf", lambda: run_pipeline(root, sequence, "inaf", args.work, frames)))
+        for _ in range(max(1, args.repeat)):
+            for method, run in methods:
+                measured = run()
+                tries.setdefault((drive, method), []).append(measured)
+                print(f"{drive:32} {method:9} {measured.fps:6.2f} frames/s  {measured.peak_rss_mb:6.0f} MiB", flush=True)
+        accuracy += [(drive, method, median_run(tries[drive, method])) for method, _ in methods]
 
     root, sequence = simulated(args.work, "kitti:00", args.long, seed=7)
     memory: list[tuple[str, Measured]] = []
@@ -277,7 +294,7 @@ def main() -> None:
     seconds, rss = measure(rerun_command)
     rerun = Measured(rerun_command, seconds, rss, longest.frames, {})
     print(f"backend-only re-run {seconds:.1f} s against {longest.seconds:.1f} s cold", flush=True)
-    write_results(args.out, args, accuracy, memory, (rerun, longest.seconds / seconds), started)
+    write_results(args.out, args, accuracy, memory, (rerun, longest.seconds / seconds), started, tries)
     print(f"wrote {args.out}")
 
 

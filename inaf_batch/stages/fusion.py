@@ -79,7 +79,7 @@ def compute(ctx: StageContext) -> None:
         alignment = _needed(ctx, "alignment", "INAF gates on the alignment errors")
         errors = alignment_errors(alignment, frames)
     inputs = (None if icp is None else icp[pairs], None if dl is None else dl[pairs], None if base is None else base[pairs])
-    with one_torch_thread():  # beside ICP's thread, and the same bits on any machine (nn.threads)
+    with one_torch_thread():  # one pair's small tensors: a second thread only waits; the same bits on any machine (nn.threads)
         if alignment is not None and ctx.config.adapt:
             # streamed alongside the pairs, a bar over them (and where a Ctrl-C stops the stage)
             feedback = ctx.progress(itertools.islice(iter_feedback(alignment), 1, None), n - 1, "fusion")

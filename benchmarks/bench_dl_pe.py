@@ -1,6 +1,7 @@
 """DL-PE on its own: the `dl_pe` pipeline's accuracy on held-out drives beside `icp`, its motion
 while the car stands, how far it departs from `icp` on the real KITTI scans, and its inference
-milliseconds a pair on 2 cores, range image included.
+milliseconds a pair on one torch thread as the pipeline runs it (--threads to change), range image
+included.
 
     .venv/bin/python benchmarks/bench_dl_pe.py --drive urban-09=ROOT:09 --drive tunnel=ROOT2:00 [--weights PT]
 

@@ -1,5 +1,5 @@
-"""Inference cost per frame of the learned pipelines on 2 cores: range image, CNN, fusion and
-LSTM, measured on the real KITTI scans (goal: at most 40 ms a frame for all of it).
+"""Inference cost per frame of the learned pipelines on one torch thread (--threads): range image,
+CNN, fusion and LSTM, measured on the real KITTI scans (goal: at most 40 ms a frame for all of it).
 
     .venv/bin/python benchmarks/bench_inference.py [--checkpoint PATH] [--repeat 30]
 

@@ -285,9 +285,9 @@ def run(
 def one_blas_thread() -> Iterator[None]:
     """numpy's and scipy's OpenBLAS on one thread while the stages run: the lanes are the run's
     parallelism, a stage a core, and a BLAS call's own threads only wait, spinning, for cores the
-    other stages hold. On 2 cores and 500 simulated frames, two BLAS threads made the fusion stage
-    take 9.5 s instead of 6.8 s and ICP 35.7 s instead of 31.8 s. The caller's limits come back
-    after the run."""
+    other stages hold (in single cold runs on 2 cores and 500 simulated frames, with two BLAS
+    threads fusion took 9.5 s instead of 6.8 s and ICP 35.7 s instead of 31.8 s). The caller's
+    limits come back after the run."""
     import scipy.spatial  # noqa: F401 - loads scipy's OpenBLAS, so that the limit reaches it too
     from threadpoolctl import threadpool_limits
 

@@ -2,8 +2,9 @@
 
 The pipeline's torch work is small tensors (one pair's gate and LSTM step, four image pairs a CNN
 call) beside a busy ICP thread on the same cores. A second torch thread gains nothing there: each
-of oneDNN's parallel regions waits for it, and on 2 shared cores the fusion stage took 10.0 s
-instead of 6.0 s on 500 simulated frames, dl_pe 17.9 s instead of 16.6 s. One thread also makes
+of oneDNN's parallel regions waits for it (in single cold runs on 2 shared cores and 500
+simulated frames, the fusion stage took 10.0 s instead of 6.0 s and dl_pe 17.9 s instead of 16.6
+s; this machine's timings vary by some 20 % from run to run). One thread also makes
 the results the same bits on any machine: reductions split across threads (the LSTM's backward,
 a convolution's sums) change in the last bits with the thread count."""
 

@@ -42,11 +42,20 @@ def load_model(weights: str):  # noqa: ANN201
     return _load(path, path.stat().st_mtime_ns)
 
 
-def encoder_key(config: DlPeConfig) -> str:
+def checkpoint_digests(weights: str) -> dict:
+    """``{"sha256", "encoder_digest"}`` of the checkpoint a config names: a shipped one's from
+    weights/digests.json (no torch), any other's from loading (and so checking) it."""
     from inaf_batch.weights import resolve, shipped_digests
 
-    known = shipped_digests(resolve(config.weights))
-    digest = known["encoder_digest"] if known is not None else load_model(config.weights).encoder_digest
+    known = shipped_digests(resolve(weights))
+    if known is not None:
+        return known
+    model = load_model(weights)
+    return {"sha256": model.sha256, "encoder_digest": model.encoder_digest}
+
+
+def encoder_key(config: DlPeConfig) -> str:
+    digest = checkpoint_digests(config.weights)["encoder_digest"]
     if digest is None:
         raise ConfigError(f"weights '{config.weights}'", "this checkpoint has no DL-PE range-image encoder")
     return str(digest)

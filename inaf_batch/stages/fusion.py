@@ -15,7 +15,7 @@ from inaf_batch.engine.cache import CacheEntry
 from inaf_batch.engine.dag import Stage, StageContext
 from inaf_batch.errors import ConfigError
 from inaf_batch.engine.schemas import load_schema
-from inaf_batch.stages.dl_pe import load_model
+from inaf_batch.stages.dl_pe import checkpoint_digests, load_model
 from inaf_batch.engine.readers import alignment_errors, dl_inputs, iter_feedback, registration_inputs
 from inaf_batch.engine.tables import fixed_column, optional_list_column
 
@@ -33,10 +33,7 @@ class FusionConfig:
 
 
 def weights_key(config: FusionConfig) -> str:
-    from inaf_batch.weights import resolve, shipped_digests
-
-    known = shipped_digests(resolve(config.weights))
-    return known["sha256"] if known is not None else load_model(config.weights).sha256
+    return checkpoint_digests(config.weights)["sha256"]
 
 
 def _adapt_config(config: FusionConfig):  # noqa: ANN202

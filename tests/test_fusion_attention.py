@@ -321,9 +321,10 @@ def _adapting_reference(model, icp, dl, base, errors, feedback, config):
 
 @pytest.mark.parametrize("motion_gate", [False, True])
 def test_predict_adapting_matches_the_whole_net_at_every_evaluation_bit_for_bit(motion_gate: bool):
-    """Computing the gate's inputs once per pair and reusing the adapter's evaluation as the
-    pair's prediction changes nothing: the same bits as running the whole net each time (with
-    INAF's motion gate too, which mixes DL-PE's motion into the base)."""
+    """Computing the gate's inputs once per pair, evaluating a step's tries as one batch and
+    reusing the adapter's evaluation as the pair's prediction changes nothing: the same bits as
+    running the whole net for each try in turn (with INAF's motion gate too, which mixes DL-PE's
+    motion into the base)."""
     import numpy as np
 
     from inaf_batch.nn.adapt import AdaptConfig
@@ -341,6 +342,58 @@ def test_predict_adapting_matches_the_whole_net_at_every_evaluation_bit_for_bit(
     for name in ("relative", "correction", "z", "weights"):
         expected = torch.cat([getattr(o, name)[0] for o in outputs]).numpy()
         assert np.array_equal(getattr(prediction, name), expected.astype(getattr(prediction, name).dtype)), name
+
+
+def test_batched_tries_keep_the_same_steps_in_fewer_calls():
+    """The adapter with ``energies`` (a failed full step's halvings in one call) keeps the same
+    steps, ends at the same gate with the same energies as trying one at a time, and calls
+    ``energy()`` less."""
+    from inaf_batch.nn.adapt import AdaptConfig, OnlineAdapter
+
+    target = torch.tensor([0.3, -0.2, 0.1], dtype=torch.float64)
+    config = AdaptConfig(steps=3, step=1.0, max_drift=2.0, pull=0.1, halvings=4)  # the first tries overshoot
+
+    def adapted(batched: bool):
+        gate = torch.nn.Parameter(torch.zeros(3, dtype=torch.float64))
+        adapter, calls, batches = OnlineAdapter([gate], config), [], []
+
+        def energy() -> torch.Tensor:
+            calls.append(1)
+            return ((gate - target) ** 2).sum()
+
+        def energies(tries):
+            batches.append(len(tries))
+            return [((values[0] - target) ** 2).sum() for values in tries]
+
+        result = adapter.adapt(energy, overlap=1.0, energies=energies if batched else None)
+        return result, gate.detach().clone(), len(calls), batches
+
+    one, gate_one, calls_one, _ = adapted(False)
+    batch, gate_batch, calls_batch, batches = adapted(True)
+    assert one.steps_kept == batch.steps_kept > 0 and one.energy_before == batch.energy_before
+    assert one.energy_after == batch.energy_after < one.energy_before and torch.equal(gate_one, gate_batch)
+    assert batches and set(batches) == {config.halvings} and calls_batch < calls_one  # the full step alone, then the halvings at once
+
+
+def test_fused_features_of_gates_are_fuse_under_each_gate():
+    """One batched forward over several values of the gate's parameters gives, for each, what
+    fuse gives with those values loaded."""
+    model, icp, dl, _, errors, _ = _adapting_drive()
+    fusion = model.net.fusion
+    theta_icp, theta_dl = model.net.branch_features(torch.from_numpy(icp[:1])[None], torch.from_numpy(dl[:1])[None])
+    normalized = fusion.normalize_errors(torch.from_numpy(errors[:1])[None])
+    trained = [p.detach().clone() for p in fusion.gate_parameters()]
+    g = torch.Generator().manual_seed(3)
+    gates = [[p + 0.3 * torch.randn(p.shape, generator=g) for p in trained] for _ in range(4)]
+    with torch.no_grad():
+        together = fusion.fused_features_of_gates(theta_icp, theta_dl, normalized, gates)
+        assert together.shape == (4, 1, fusion.out_dim)
+        for k, values in enumerate(gates):
+            for p, v in zip(fusion.gate_parameters(), values):
+                p.copy_(v)
+            torch.testing.assert_close(together[k], fusion.fuse(theta_icp, theta_dl, normalized).z[0], rtol=1e-6, atol=1e-7)
+        for p, v in zip(fusion.gate_parameters(), trained):
+            p.copy_(v)
 
 
 # --------------------------------------------------------------------------- INAF's motion gate

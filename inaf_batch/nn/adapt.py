@@ -82,18 +82,36 @@ class OnlineAdapter:
             return values
         return [a + o * (self.config.max_drift / norm) for a, o in zip(self.anchor, offset)]
 
-    def adapt(self, energy: Callable[[], Tensor], overlap: float) -> AdaptResult:
+    def adapt(self, energy: Callable[[], Tensor], overlap: float,
+              energies: Callable[[list[list[Tensor]]], Sequence[Tensor]] | None = None) -> AdaptResult:
         """``energy()`` recomputes E of the current frame's prediction with the current gate.
 
-        The result's ``evaluation`` names the call that saw the final gate, so the caller can keep
-        that call's prediction instead of computing it again (the same gate gives the same bits)."""
+        ``energies(candidates)``, where given, evaluates E at several candidate gates (parameter
+        values in ``parameters``' order) in one call, without a graph: a step whose full length
+        fails then tries all its halvings in that one call instead of one call each. Either way the first
+        candidate that lowers the objective is kept, and the energy reported for the gate kept is
+        a call's. (A batch's products may differ from one call's in the last bits, so a near tie
+        can go the other way: on simulated KITTI 10, the regression's eleven drives and six of the
+        seven held-out drives every prediction came out the same bits as trying one at a time; in
+        the tunnel with turns one pair of 399 did, moving the path by 6 micrometres.)
+
+        The result's ``evaluation`` names the call of ``energy()`` that saw the final gate, so the
+        caller can keep that call's prediction instead of computing it again (the same gate gives
+        the same bits)."""
         config = self.config
         if overlap < config.min_overlap or config.steps == 0:
             return AdaptResult(float("nan"), float("nan"), 0, True)
+        calls = 0
+
+        def call() -> Tensor:
+            nonlocal calls
+            calls += 1
+            return energy()
+
         with torch.enable_grad():
-            start_energy = energy()
+            start_energy = call()
             e0 = float(start_energy.detach())
-            current, after, evaluation, calls = self._objective(start_energy, e0), e0, 0, 1
+            current, after, evaluation = self._objective(start_energy, e0), e0, 0
             kept = 0
             for _ in range(config.steps):
                 grads = torch.autograd.grad(current, self.parameters, allow_unused=True)
@@ -102,26 +120,46 @@ class OnlineAdapter:
                 if not norm > 0 or norm != norm:
                     break
                 start = [p.detach().clone() for p in self.parameters]
-                length, improved = config.step, None
-                for _ in range(config.halvings + 1):
-                    self._set(self._within_drift([s - (length / norm) * g for s, g in zip(start, grads)]))
-                    with torch.no_grad():  # most tries fail (simulated 10: 191 steps kept over 499 pairs): no graph for them
-                        value = energy()
-                        candidate, calls = self._objective(value, e0), calls + 1
-                    if float(candidate) < float(current.detach()):
-                        improved = candidate
-                        break
-                    length /= 2
-                if improved is None:  # no step helps: back to where this step started
+                with torch.no_grad():
+                    tries = [self._within_drift([s - (config.step / 2**i / norm) * g for s, g in zip(start, grads)])
+                             for i in range(config.halvings + 1)]
+                    found = self._first_better(tries, float(current.detach()), e0, call, energies)
+                if found is None:  # no step helps: back to where this step started
                     self._set(start)
                     break
+                value, seen_by_call = found
                 kept += 1
-                after, evaluation = float(value), calls - 1  # E at the gate kept
                 if kept < config.steps:  # the next gradient needs this gate's graph: evaluated again, the same bits
-                    current, evaluation, calls = self._objective(energy(), e0), calls, calls + 1
-                else:
-                    current = improved
+                    value = call()
+                    current = self._objective(value, e0)
+                elif not seen_by_call:  # the frame's prediction comes from a call at the gate it ends with
+                    with torch.no_grad():
+                        value = call()
+                after, evaluation = float(value.detach()), calls - 1
         return AdaptResult(e0, after, kept, False, evaluation)
+
+    def _first_better(self, tries: list[list[Tensor]], current: float, scale: float, call: Callable[[], Tensor],
+                      energies: Callable[[list[list[Tensor]]], Sequence[Tensor]] | None) -> tuple[Tensor, bool] | None:
+        """The first of ``tries`` whose objective is under ``current``, set as the gate: (its E,
+        whether the last ``call()`` saw it); None when none is. The tries run without a graph. The
+        full step is tried alone: where the feedback is clear it is kept at once (a straight
+        tunnel: every step of every pair), and a batch would evaluate the halvings for nothing.
+        Where it fails, as it mostly does (simulated 10: 191 steps kept over 499 pairs), the
+        halvings are tried as one batch where ``energies`` allows."""
+        for index, values in enumerate(tries):
+            if index == 1 and energies is not None:
+                break
+            self._set(values)
+            value = call()
+            if float(self._objective(value, scale)) < current:
+                return value, True
+        else:
+            return None
+        for values, value in zip(tries[1:], energies(tries[1:]), strict=True):
+            self._set(values)
+            if float(self._objective(value, scale)) < current:
+                return value, False
+        return None
 
     def reset(self) -> None:
         self._set(self.anchor)

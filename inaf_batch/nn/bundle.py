@@ -23,6 +23,7 @@ from inaf_batch.nn.range_flow import Projection, RangeFlowEncoder
 from inaf_batch.nn.adapt import AdaptResult, OnlineAdapter
 from inaf_batch.nn.fusion import InafFusion
 from inaf_batch.nn.model import ModelConfig, NetOutput, OdometryNet, build_range_encoder
+from inaf_batch.nn.pose import apply_correction
 from inaf_batch.nn.threads import one_torch_thread
 
 
@@ -136,8 +137,9 @@ def predict_adapting(model: LearnedOdometry, icp_features: Any, dl_features: Any
     taken one item per pair, so it may be a stream: a drive's correspondences need not fit in memory.
 
     The same numbers as running the whole net at every evaluation, for less: what comes before
-    the gate is computed once per pair (:class:`_Pair`), and the pair's prediction is the
-    adapter's own evaluation at the gate it kept."""
+    the gate is computed once per pair (:class:`_Pair`), a step's tries are evaluated as one
+    batch (:meth:`_Pair.relatives_of_gates`), and the pair's prediction is the adapter's own
+    evaluation at the gate it kept."""
     import numpy as np
 
     fusion = model.net.fusion
@@ -202,6 +204,15 @@ class _Pair:
                 pair_base = model.net.motion_base(pair_base, dl, motion)
         return cls(theta_icp, theta_dl, normalized, motion, pair_base)
 
+    def relatives_of_gates(self, model: LearnedOdometry, state: Any, gates: list[list[torch.Tensor]]) -> torch.Tensor:
+        """The predicted motion ``(G, 4, 4)`` under each of several values of the gate's
+        parameters, in one batched forward: fusion, LSTM step and correction as in :meth:`predict`."""
+        with one_torch_thread():
+            z = model.net.fusion.fused_features_of_gates(self.theta_icp, self.theta_dl, self.errors, gates)
+            batch = None if state is None else tuple(s.expand(s.shape[0], len(gates), s.shape[2]).contiguous() for s in state)
+            correction, _ = model.net.head(z, batch)
+            return apply_correction(self.base.reshape(1, 1, 4, 4).expand(len(gates), 1, 4, 4), correction)[:, 0]
+
     def predict(self, model: LearnedOdometry, state: Any) -> NetOutput:
         """``model.net``'s output for this pair with the current gate: the same operations from the gate on."""
         with one_torch_thread():
@@ -223,7 +234,12 @@ def _adapt_pair(model: LearnedOdometry, adapter: OnlineAdapter, pair: _Pair, sta
         with one_torch_thread():  # ~10k correspondences: a second thread made each product 5-10x slower
             return alignment_energy_torch(alignment_errors_torch(out.relative[0, 0], fixed))
 
-    result = adapter.adapt(energy, overlap)
+    def energies(gates: list[list[torch.Tensor]]) -> list[torch.Tensor]:
+        relatives = pair.relatives_of_gates(model, state, gates)
+        with one_torch_thread():
+            return [alignment_energy_torch(alignment_errors_torch(relative, fixed)) for relative in relatives]
+
+    result = adapter.adapt(energy, overlap, energies)
     if result.skipped:
         return None, result
     out, model.net.fusion.last_gate = seen[result.evaluation]

@@ -286,6 +286,17 @@ class InafFusion(Fusion):
             self._update_stats(log_e)
         return self.normalize_errors(errors)
 
+    def fused_features_of_gates(self, theta_icp: Tensor, theta_dl: Tensor, normalized: Tensor,
+                                gates: list[list[Tensor]]) -> Tensor:
+        """:meth:`fuse`'s ``z`` for one sample (``(1, 1, dim)`` inputs) under each of several values
+        of the gate's parameters (each a list in :meth:`gate_parameters`' order), stacked ``(G, 1,
+        out_dim)``: one batched forward for an adaptation's line search instead of one a try."""
+        stacked = [torch.stack(values) for values in zip(*gates, strict=True)]
+        x = normalized.reshape(1, 1, -1).expand(len(gates), 1, -1)
+        w = _squash(torch.sigmoid(_forward_stacked(self.gate_net, stacked, x)))
+        w_icp, w_dl = w.split([self.icp_dim, self.dl_dim], dim=-1)
+        return self.net(torch.cat([w_icp * theta_icp.reshape(1, 1, -1), w_dl * theta_dl.reshape(1, 1, -1)], dim=-1))
+
     def fuse(self, theta_icp: Tensor, theta_dl: Tensor, normalized: Tensor, motion: Tensor | None = None) -> FusionOutput:
         """The forward from :meth:`prepare_errors`' ``e'`` (and :meth:`motion_share`'s ``motion``)
         on: the gate and what follows it. The online adaptation re-runs only this part, since
@@ -298,6 +309,20 @@ class InafFusion(Fusion):
         if motion is not None:
             weights = torch.cat([weights, motion], dim=-1)
         return FusionOutput(z, weights, motion)
+
+
+def _forward_stacked(net: nn.Sequential, stacked: list[Tensor], x: Tensor) -> Tensor:
+    """``net`` (Linear layers with biases, and parameter-free activations) on ``x`` ``(G, N, in)`` with the
+    g-th of ``stacked`` parameter values (``(G, ...)`` each, in ``net.parameters()`` order) for
+    the g-th batch."""
+    values = iter(stacked)
+    for layer in net:
+        if isinstance(layer, nn.Linear):
+            weight, bias = next(values), next(values)
+            x = torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
+        else:
+            x = layer(x)
+    return x
 
 
 def _squash(w: Tensor) -> Tensor:

@@ -146,14 +146,12 @@ class OnlineAdapter:
         tunnel: every step of every pair), and a batch would evaluate the halvings for nothing.
         Where it fails, as it mostly does (simulated 10: 191 steps kept over 499 pairs), the
         halvings are tried as one batch where ``energies`` allows."""
-        for index, values in enumerate(tries):
-            if index == 1 and energies is not None:
-                break
+        for values in tries if energies is None else tries[:1]:
             self._set(values)
             value = call()
             if float(self._objective(value, scale)) < current:
                 return value, True
-        else:
+        if energies is None or len(tries) == 1:
             return None
         for values, value in zip(tries[1:], energies(tries[1:]), strict=True):
             self._set(values)

@@ -27,6 +27,8 @@ from typing import Any, Self
 import numpy as np
 from bench_inference import REAL  # the benchmarks folder is the script's own
 
+DL_PE, THINNING = "DL-PE encoder, ms a batch of 4 pairs", "thinning, ms a scan"
+
 
 @dataclass(frozen=True)
 class Scans:
@@ -143,19 +145,19 @@ def main() -> None:
         bins = tuple(KittiSource(args.input, args.sequence, FrameSelection.parse(args.frames)).bins)
     scans = Scans(bins).load()
     dl_pe, thinning = dl_pe_step(scans), thinning_step(scans)
-    neighbours_alone = {"DL-PE encoder, ms a batch of 4 pairs": alone_ms(dl_pe, 20), "thinning, ms a scan": alone_ms(thinning, 50)}
+    neighbours_alone = {DL_PE: alone_ms(dl_pe, 20), THINNING: alone_ms(thinning, 50)}
     icp_ms_a_frame(scans[:3], 1)  # warm up (imports, first trees)
     context = multiprocessing.get_context("spawn")
     cases: dict[str, list[float]] = {k: [] for k in ("alone", "beside a DL-PE thread", "beside a thinning thread", "beside a thinning process")}
-    beside: dict[str, list[float]] = {"DL-PE encoder, ms a batch of 4 pairs": [], "thinning, ms a scan": []}
+    beside: dict[str, list[float]] = {DL_PE: [], THINNING: []}
     for rep in range(args.repeat):
         cases["alone"].append(icp_ms_a_frame(scans, args.passes))
         with Neighbour(dl_pe) as neighbour:
             cases["beside a DL-PE thread"].append(icp_ms_a_frame(scans, args.passes))
-        beside["DL-PE encoder, ms a batch of 4 pairs"].append(neighbour.ms_an_item)
+        beside[DL_PE].append(neighbour.ms_an_item)
         with Neighbour(thinning) as neighbour:
             cases["beside a thinning thread"].append(icp_ms_a_frame(scans, args.passes))
-        beside["thinning, ms a scan"].append(neighbour.ms_an_item)
+        beside[THINNING].append(neighbour.ms_an_item)
         ready, stop = context.Event(), context.Event()
         process = context.Process(target=_thinning_process, args=(Scans(bins), ready, stop), daemon=True)
         process.start()

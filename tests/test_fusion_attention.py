@@ -392,8 +392,6 @@ def test_fused_features_of_gates_are_fuse_under_each_gate():
             for p, v in zip(fusion.gate_parameters(), values):
                 p.copy_(v)
             torch.testing.assert_close(together[k], fusion.fuse(theta_icp, theta_dl, normalized).z[0], rtol=1e-6, atol=1e-7)
-        for p, v in zip(fusion.gate_parameters(), trained):
-            p.copy_(v)
 
 
 # --------------------------------------------------------------------------- INAF's motion gate

@@ -19,6 +19,7 @@ Plain gradient steps in a fixed order, no randomness: the same drive gives the s
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -121,9 +122,8 @@ class OnlineAdapter:
                     break
                 start = [p.detach().clone() for p in self.parameters]
                 with torch.no_grad():
-                    tries = [self._within_drift([s - (config.step / 2**i / norm) * g for s, g in zip(start, grads)])
-                             for i in range(config.halvings + 1)]
-                    found = self._first_better(tries, float(current.detach()), e0, call, energies)
+                    halved = functools.partial(self._halved_step, start, grads, norm)
+                    found = self._first_better(halved, config.halvings + 1, float(current.detach()), e0, call, energies)
                 if found is None:  # no step helps: back to where this step started
                     self._set(start)
                     break
@@ -138,22 +138,30 @@ class OnlineAdapter:
                 after, evaluation = float(value.detach()), calls - 1
         return AdaptResult(e0, after, kept, False, evaluation)
 
-    def _first_better(self, tries: list[list[Tensor]], current: float, scale: float, call: Callable[[], Tensor],
+    def _halved_step(self, start: list[Tensor], grads: list[Tensor], norm: float, halvings: int) -> list[Tensor]:
+        """The gate one step of ``config.step`` halved ``halvings`` times down the normalised gradient from ``start``."""
+        return self._within_drift([s - (self.config.step / 2**halvings / norm) * g for s, g in zip(start, grads)])
+
+    def _first_better(self, halved: Callable[[int], list[Tensor]], count: int, current: float, scale: float,
+                      call: Callable[[], Tensor],
                       energies: Callable[[list[list[Tensor]]], Sequence[Tensor]] | None) -> tuple[Tensor, bool] | None:
-        """The first of ``tries`` whose objective is under ``current``, set as the gate: (its E,
-        whether the last ``call()`` saw it); None when none is. The tries run without a graph. The
+        """The first of the ``count`` tries ``halved(0), halved(1), ...`` whose objective is under
+        ``current``, set as the gate: (its E, whether the last ``call()`` saw it); None when none
+        is. A try is made only when it is needed, and runs without a graph. The
         full step is tried alone: where the feedback is clear it is kept at once (a straight
         tunnel: every step of every pair), and a batch would evaluate the halvings for nothing.
         Where it fails, as it mostly does (simulated 10: 191 steps kept over 499 pairs), the
         halvings are tried as one batch where ``energies`` allows."""
-        for values in tries if energies is None else tries[:1]:
-            self._set(values)
+        alone = count if energies is None else 1
+        for i in range(alone):
+            self._set(halved(i))
             value = call()
             if float(self._objective(value, scale)) < current:
                 return value, True
-        if energies is None or len(tries) == 1:
+        if energies is None or count == 1:
             return None
-        for values, value in zip(tries[1:], energies(tries[1:]), strict=True):
+        tries = [halved(i) for i in range(1, count)]
+        for values, value in zip(tries, energies(tries), strict=True):
             self._set(values)
             if float(self._objective(value, scale)) < current:
                 return value, False

@@ -293,9 +293,12 @@ class InafFusion(Fusion):
         out_dim)``: one batched forward for an adaptation's line search instead of one a try."""
         stacked = [torch.stack(values) for values in zip(*gates, strict=True)]
         x = normalized.reshape(1, 1, -1).expand(len(gates), 1, -1)
-        w = _squash(torch.sigmoid(_forward_stacked(self.gate_net, stacked, x)))
+        return self._gated_features(_squash(torch.sigmoid(_forward_stacked(self.gate_net, stacked, x))), theta_icp, theta_dl)
+
+    def _gated_features(self, w: Tensor, theta_icp: Tensor, theta_dl: Tensor) -> Tensor:
+        """``z``: the branches' features weighted by the gate ``w`` (broadcast), then the net."""
         w_icp, w_dl = w.split([self.icp_dim, self.dl_dim], dim=-1)
-        return self.net(torch.cat([w_icp * theta_icp.reshape(1, 1, -1), w_dl * theta_dl.reshape(1, 1, -1)], dim=-1))
+        return self.net(torch.cat([w_icp * theta_icp, w_dl * theta_dl], dim=-1))
 
     def fuse(self, theta_icp: Tensor, theta_dl: Tensor, normalized: Tensor, motion: Tensor | None = None) -> FusionOutput:
         """The forward from :meth:`prepare_errors`' ``e'`` (and :meth:`motion_share`'s ``motion``)
@@ -303,8 +306,8 @@ class InafFusion(Fusion):
         nothing before it depends on the gate."""
         w = self._gate_of_normalized(normalized)
         self.last_gate = w.detach()
+        z = self._gated_features(w, theta_icp, theta_dl)
         w_icp, w_dl = w.split([self.icp_dim, self.dl_dim], dim=-1)
-        z = self.net(torch.cat([w_icp * theta_icp, w_dl * theta_dl], dim=-1))
         weights = torch.cat([w_icp.mean(dim=-1, keepdim=True), w_dl.mean(dim=-1, keepdim=True)], dim=-1)
         if motion is not None:
             weights = torch.cat([weights, motion], dim=-1)

@@ -27,6 +27,7 @@ from inaf_batch.registration.voxel_map import (  # noqa: E402
     VoxelHashMap,
     smallest_eigenvectors,
     voxel_down_sample,
+    voxel_first_indices,
 )
 
 KITTI_DIR = Path(__file__).parent / "data" / "kitti_real_00_f01-10" / "sequences" / "00" / "velodyne"
@@ -278,6 +279,18 @@ def test_voxel_down_sample_keeps_first_point_per_voxel():
     keys = np.floor(out / 2.0).astype(np.int64)
     assert len(np.unique(keys, axis=0)) == len(out) == len(np.unique(np.floor(cloud / 2.0), axis=0))
     assert out.dtype == np.float64
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("voxel", [0.35, 1.0])
+def test_voxel_first_indices_match_a_lexicographic_unique(kitti_scans, dtype, voxel):
+    # scan order (most neighbours share a voxel, the case the run filter shortens), reversed and
+    # shuffled; the reference floors in the input's precision, as the function documents
+    scan = kitti_scans[0][:, :3].astype(dtype)
+    for pts in (scan, scan[::-1].copy(), np.random.default_rng(4).permutation(scan)):
+        cells = np.floor(pts * pts.dtype.type(1.0 / voxel)).astype(np.int64)
+        _, first = np.unique(cells, axis=0, return_index=True)
+        np.testing.assert_array_equal(voxel_first_indices(pts, voxel), np.sort(first))
 
 
 def test_voxel_map_caps_spacing_and_crops():

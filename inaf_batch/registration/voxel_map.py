@@ -71,10 +71,14 @@ def voxel_down_sample(points: np.ndarray, voxel_size: float) -> np.ndarray:
 def voxel_first_indices(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """Ascending indices of the first point in each ``voxel_size`` voxel of finite (N,3) ``points``.
 
-    Vectorised as a single ``np.sort`` of ``voxel key << index_bits | index``
+    Vectorised as one ``np.sort`` of ``voxel key << index_bits | index``
     (numpy's SIMD sort), the voxel coordinates computed in the input's
     precision (float32 scans are not converted as a whole) and the key in
-    float64 arithmetic (exact below 2**53).
+    float64 arithmetic (exact below 2**53).  Only the points whose voxel
+    differs from the previous point's are sorted: the others cannot be first
+    in theirs, and in a scan's own order most neighbours share a voxel (two
+    thirds at 0.35 m, five sixths at 1 m on simulated HDL-64 scans), so the
+    sort is several times shorter.
     """
     pts = np.asarray(points)
     if pts.dtype not in (np.float32, np.float64):
@@ -92,19 +96,27 @@ def voxel_first_indices(points: np.ndarray, voxel_size: float) -> np.ndarray:
         cells = np.floor(pts.astype(np.float64) * inv).astype(np.int64)
         _, keep = np.unique(cells, axis=0, return_index=True)
         return np.sort(keep)
-    cells = np.floor(pts * pts.dtype.type(inv))
+    cells = pts * pts.dtype.type(inv)
+    np.floor(cells, out=cells)  # in place: a fresh multi-MB temporary costs more than the floor
     cells += pts.dtype.type(half)
     key = cells[:, 0].astype(np.float64)
     key *= span
     key += cells[:, 1]
     key *= span
     key += cells[:, 2]
-    packed = np.sort((key.astype(np.int64) << idx_bits) | np.arange(n, dtype=np.int64))
-    vox = packed >> idx_bits
-    first = np.empty(n, dtype=bool)
-    first[0] = True
-    np.not_equal(vox[1:], vox[:-1], out=first[1:])
+    key = key.astype(np.int64)
+    candidates = np.flatnonzero(_starts_of_runs(key))
+    packed = np.sort((key[candidates] << idx_bits) | candidates)
+    first = _starts_of_runs(packed >> idx_bits)
     return np.sort(packed[first] & ((1 << idx_bits) - 1))
+
+
+def _starts_of_runs(values: np.ndarray) -> np.ndarray:
+    """Whether each element differs from the one before it (the first always does)."""
+    starts = np.empty(len(values), dtype=bool)
+    starts[:1] = True
+    np.not_equal(values[1:], values[:-1], out=starts[1:])
+    return starts
 
 
 def smallest_eigenvectors(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -303,18 +315,14 @@ class VoxelHashMap:
         keys = keys[order]
         if len(keys) == 0:
             return order, keys
-        first = np.empty(len(keys), dtype=bool)  # one point per sub-cell among the new ones
-        first[0] = True
-        np.not_equal(keys[1:], keys[:-1], out=first[1:])
+        first = _starts_of_runs(keys)  # one point per sub-cell among the new ones
         free = first & ~_contains(self._base_keys, keys) & ~_contains(self._recent_keys, keys)
         order, keys = order[free], keys[free]
         if len(keys) == 0:
             return order, keys
         # voxel cap: the map's points of the voxel, then the new ones in sub-cell order
         coarse = keys >> _SUB_BITS
-        start = np.empty(len(coarse), dtype=bool)
-        start[0] = True
-        np.not_equal(coarse[1:], coarse[:-1], out=start[1:])
+        start = _starts_of_runs(coarse)
         group_start = np.flatnonzero(start)
         rank = np.arange(len(keys)) - group_start[np.cumsum(start) - 1]
         in_map = _voxel_counts(self._base_keys, coarse) + _voxel_counts(self._recent_keys, coarse)

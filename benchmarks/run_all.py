@@ -70,7 +70,10 @@ def measure(command: list[str]) -> tuple[float, float]:
     return seconds, usage.ru_maxrss / 1024.0  # Linux reports KiB
 
 
-def run_pipeline(root: Path, sequence: str, pipeline: str, work: Path, frames: int, frame_range: str | None = None) -> Measured:
+def run_pipeline(root: Path, sequence: str, pipeline: str, work: Path, frames: int, frame_range: str | None = None,
+                 keep_cache: bool = False) -> Measured:
+    """One cold run in its own process; its cache is removed afterwards unless ``keep_cache`` (the
+    longest run's serves the backend-only re-run): the 4,541-frame run's alone takes 7.5 GB."""
     name = f"{pipeline}-{sequence}-{frames}"
     out, cache = work / "runs" / name, work / "caches" / name
     shutil.rmtree(out, ignore_errors=True)
@@ -79,6 +82,8 @@ def run_pipeline(root: Path, sequence: str, pipeline: str, work: Path, frames: i
     if frame_range:
         command += ["--frames", frame_range]
     seconds, rss = measure(command)
+    if not keep_cache:
+        shutil.rmtree(cache, ignore_errors=True)
     stages = tuple(json.loads((out / "manifest.json").read_text())["stages"])
     return Measured(command, seconds, rss, frames, json.loads((out / "metrics.json").read_text()), stages)
 
@@ -281,7 +286,7 @@ def main() -> None:
     memory: list[tuple[str, Measured]] = []
     for frames in [n for n in (500, 1500) if n < args.long] + [args.long]:
         frame_range = f"0:{frames}"
-        runs = [("inaf", lambda: run_pipeline(root, sequence, "inaf", args.work, frames, frame_range))]
+        runs = [("inaf", lambda: run_pipeline(root, sequence, "inaf", args.work, frames, frame_range, keep_cache=frames == args.long))]
         if frames < args.long:
             runs.append(("KISS-ICP", lambda: run_kiss(root, sequence, args.work, frames, frame_range)))
         for method, run in runs:

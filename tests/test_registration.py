@@ -24,6 +24,7 @@ from inaf_batch.registration.icp import (  # noqa: E402
     kernel_weights,
 )
 from inaf_batch.registration.voxel_map import (  # noqa: E402
+    NearestMemo,
     VoxelHashMap,
     smallest_eigenvectors,
     voxel_down_sample,
@@ -427,3 +428,33 @@ def test_voxel_map_crops_and_caps_between_merges():
     removed = vmap._pts[1 : vmap._n + 1][vmap._state[1 : vmap._n + 1] == 3]
     _, targets, _ = vmap.correspondences(removed[:50], 0.3)
     assert np.linalg.norm(targets - origin, axis=1).max(initial=0.0) <= 12.0
+
+
+def _moved(points: np.ndarray, yaw: float, shift: float) -> np.ndarray:
+    """``points`` turned by ``yaw`` about the origin and shifted along x: a pose update's effect."""
+    return points @ _rz(yaw).T + [shift, 0.0, 0.0]
+
+
+def test_nearest_memo_gives_the_answer_of_a_fresh_search():
+    # two identical maps with a recent part and removed points; one answers through a memo, the
+    # other from its trees, for the same points moved a little (later Gauss-Newton steps), a lot
+    # (a re-search everywhere) and back, then once more after an update (the memo is stale)
+    (with_memo, fresh), origin = _drive_maps((1e9, 1e9))
+    assert with_memo._removed and with_memo._n_base < with_memo._n
+    rng = np.random.default_rng(3)
+    query = with_memo.points[::5] + rng.normal(0, 0.2, (len(with_memo.points[::5]), 3))
+    memo = NearestMemo()
+    steps = [(0.0, 0.0), (1e-4, 0.002), (3e-4, 0.01), (2e-3, 0.05), (0.05, 0.6), (1e-4, 0.002), (0.0, 0.0)]
+    reused = 0
+    for yaw, shift in steps:
+        moved = _moved(query, yaw, shift)
+        for got, want in zip(with_memo.correspondences(moved, 0.4, memo), fresh.correspondences(moved, 0.4)):
+            np.testing.assert_array_equal(got, want)
+        reused += int(np.count_nonzero((memo.at != moved).any(axis=1)))  # answered from the memo
+    assert reused > len(query)  # the memo decided for many points, not only the trees
+    # the sensor moves on: the crop removes remembered points, new ones fill free sub-cells
+    scan = query[::3] + rng.normal(0, 0.05, (len(query[::3]), 3))
+    for vmap in (with_memo, fresh):
+        vmap.update(scan, origin=origin + [4.0, 0.0, 0.0])
+    for got, want in zip(with_memo.correspondences(query, 0.4, memo), fresh.correspondences(query, 0.4)):
+        np.testing.assert_array_equal(got, want)

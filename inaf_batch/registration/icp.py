@@ -44,7 +44,7 @@ import numpy as np
 from inaf_batch.geometry import se3
 
 from .quality import RegistrationQuality, compute_quality, point_to_plane_jacobians
-from .voxel_map import VoxelHashMap, voxel_down_sample, voxel_first_indices
+from .voxel_map import NearestMemo, VoxelHashMap, voxel_down_sample, voxel_first_indices
 
 __all__ = [
     "IcpConfig",
@@ -248,13 +248,14 @@ def align_point_to_plane(
     sel = np.empty(0, dtype=np.intp)
     targets = normals = np.empty((0, 3))
     moved = math.inf  # |(omega, v)| accumulated since the last correspondence search
+    memo = NearestMemo()  # later searches of this frame ask the trees only where a neighbour may change
     scale = inlier = kernel_scale
     refine = mad_scale and kernel != "none"
     refine_quality = not refine  # the quality's inlier scale still to set from the MAD
     for iterations in range(1, max_iterations + 1):
         if moved > reassociate:
             world = source @ rot.T + trans
-            sel, targets, normals = voxel_map.correspondences(world, max_correspondence_distance)
+            sel, targets, normals = voxel_map.correspondences(world, max_correspondence_distance, memo)
             if len(sel) < 6:
                 break
             matched = source[sel]

@@ -29,6 +29,11 @@ instead of a per-point hash-table walk:
   segment on far ground that later scans will complete, or scattered) stays
   pending and is retried after later updates, ``normal_retries`` times at
   most, then is marked as having no normal and never matched.
+* One alignment searches the same points several times, each a little moved.  A
+  ``NearestMemo`` keeps each point's nearest map point and the distance of the
+  second: until the point has moved by half the gap, its nearest cannot have
+  changed, so later searches ask the trees only for the rest (about a third on
+  simulated KITTI) and give the same answers.
 
 Everything here is deterministic: no randomness, no thread-order-dependent
 reductions (cKDTree answers each query independently; sums are numpy's).
@@ -38,11 +43,12 @@ from __future__ import annotations
 
 import math
 import os
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["VoxelHashMap", "voxel_down_sample", "voxel_first_indices", "smallest_eigenvectors"]
+__all__ = ["NearestMemo", "VoxelHashMap", "voxel_down_sample", "voxel_first_indices", "smallest_eigenvectors"]
 
 _COORD_BITS = 18
 _COORD_MASK = (1 << _COORD_BITS) - 1
@@ -53,6 +59,10 @@ _PENDING = 0
 _VALID = 1
 _NO_NORMAL = 2
 _REMOVED = 3  # cropped away; left in place until the next rebuild
+
+# Distances this close to a decision's boundary are searched again rather than reused: far above
+# the rounding of a float64 distance between points a few km apart, far below any map spacing.
+_MEMO_MARGIN = 1e-9
 
 
 def voxel_down_sample(points: np.ndarray, voxel_size: float) -> np.ndarray:
@@ -168,6 +178,27 @@ def smallest_eigenvectors(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return eig, vec
 
 
+@dataclass
+class NearestMemo:
+    """What one alignment's searches learnt about the nearest map points of its query points, so
+    that the next search of the same points asks the trees only for those that may have changed.
+
+    At the last search of point i from ``at[i]``, its nearest alive map point within ``radius``
+    was ``row[i]`` (0: none), and every other alive map point lay at least ``clear[i]`` away.  By
+    the triangle inequality, once the point has moved by ``d``, any other map point lies at least
+    ``clear[i] - d`` away: while the remembered point is nearer than that, it is still the nearest.
+    Valid for one state of one map (``version``); start a new memo for each alignment."""
+
+    version: int = -1
+    radius: float = math.nan
+    at: np.ndarray | None = None
+    row: np.ndarray | None = None
+    clear: np.ndarray | None = None
+
+    def fits(self, version: int, radius: float, count: int) -> bool:
+        return self.at is not None and self.version == version and self.radius == radius and len(self.at) == count
+
+
 class VoxelHashMap:
     """Bounded world-frame point map with per-point normals (see module doc).
 
@@ -229,6 +260,7 @@ class VoxelHashMap:
         self._base_tree: cKDTree | None = None
         self._recent_tree: cKDTree | None = None
         self._trees_ready = False
+        self._version = self.__dict__.get("_version", 0) + 1  # what a NearestMemo was learnt on
 
     def __len__(self) -> int:
         return self._n - self._removed
@@ -306,6 +338,7 @@ class VoxelHashMap:
         if self._n - self._n_base > self.rebuild_fraction * self._n_base or self._removed > self.rebuild_fraction * self._n:
             self._rebuild()
         self._trees_ready = False
+        self._version += 1
         return len(new_pts)
 
     def _admitted(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -469,20 +502,58 @@ class VoxelHashMap:
         self._tries[failed] += 1
         self._state[failed[self._tries[failed] > self.normal_retries]] = _NO_NORMAL
 
+    def _nearest_remembered(self, query: np.ndarray, radius: float, memo: NearestMemo) -> np.ndarray:
+        """(P,) storage row of each query point's nearest alive point within ``radius``, 0 for
+        none: the answer of ``_nearest_alive(query, 1, radius)``, from ``memo`` where it decides it,
+        from the trees (two nearest, to learn the clearance) where it does not."""
+        if not memo.fits(self._version, radius, len(query)):
+            memo.version, memo.radius = self._version, radius
+            memo.at, memo.row, memo.clear = query.copy(), *self._two_nearest(query, radius)
+            return memo.row.copy()
+        moved = np.sqrt(np.einsum("ij,ij->i", query - memo.at, query - memo.at))
+        offset = query - self._pts[memo.row]
+        dist = np.sqrt(np.einsum("ij,ij->i", offset, offset))
+        has = memo.row > 0
+        # decided where the remembered point is still the nearest, clearly inside or outside the radius
+        kept = has & (dist < memo.clear - moved - _MEMO_MARGIN) & (np.abs(dist - radius) > _MEMO_MARGIN)
+        nn = np.where(kept & (dist < radius), memo.row, 0)
+        todo = np.flatnonzero(~kept)  # (a point that had none within the radius may have one now)
+        if len(todo):
+            memo.at[todo] = query[todo]
+            memo.row[todo], memo.clear[todo] = self._two_nearest(query[todo], radius)
+            nn[todo] = memo.row[todo]
+        return nn
+
+    def _two_nearest(self, points: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+        """(row, clearance) of each point: its nearest alive point within ``radius`` (0: none) and
+        the distance of the second (``radius`` where there is none within it)."""
+        rows = self._nearest_alive(points, 2, radius)
+        clear = np.full(len(points), radius)
+        if rows.shape[1] == 2:
+            second = rows[:, 1] > 0
+            offset = points[second] - self._pts[rows[second, 1]]
+            clear[second] = np.sqrt(np.einsum("ij,ij->i", offset, offset))
+        return rows[:, 0].copy(), clear
+
     def correspondences(
-        self, query: np.ndarray, max_distance: float
+        self, query: np.ndarray, max_distance: float, memo: NearestMemo | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Nearest map point of each query point within ``max_distance``.
 
         Returns ``(query_indices, map_points, map_normals)`` for the queries
         whose nearest map point lies within range and has a normal.  Normals
         are estimated here, lazily, for matched points still pending (at
-        most one attempt per point per map update).
+        most one attempt per point per map update).  With a ``memo`` (the same
+        query points, moved, searched again), the same answer asks the trees
+        only for the points the memo cannot decide.
         """
         self.prepare()
         if self.empty:
             return np.empty(0, dtype=np.intp), np.empty((0, 3)), np.empty((0, 3))
-        nn = self._nearest_alive(query, 1, max_distance)[:, 0]
+        if memo is None:
+            nn = self._nearest_alive(query, 1, max_distance)[:, 0]
+        else:
+            nn = self._nearest_remembered(query, max_distance, memo)
         state = self._state[nn]
         todo = (state == _PENDING) & ~self._attempted[nn]
         if todo.any():

@@ -30,10 +30,10 @@ instead of a per-point hash-table walk:
   pending and is retried after later updates, ``normal_retries`` times at
   most, then is marked as having no normal and never matched.
 * One alignment searches the same points several times, each a little moved.  A
-  ``NearestMemo`` keeps each point's nearest map point and the distance of the
-  second: until the point has moved by half the gap, its nearest cannot have
-  changed, so later searches ask the trees only for the rest (about a third on
-  simulated KITTI) and give the same answers.
+  ``NearestMemo`` keeps each point's three nearest map points and the distance of
+  the fourth: while the nearest of those three is nearer than the fourth less
+  the distance moved, it is the nearest of all, so later searches ask the trees
+  only for the rest (one in twenty on simulated KITTI) and give the same answers.
 
 Everything here is deterministic: no randomness, no thread-order-dependent
 reductions (cKDTree answers each query independently; sums are numpy's).
@@ -63,6 +63,9 @@ _REMOVED = 3  # cropped away; left in place until the next rebuild
 # Distances this close to a decision's boundary are searched again rather than reused: far above
 # the rounding of a float64 distance between points a few km apart, far below any map spacing.
 _MEMO_MARGIN = 1e-9
+# Map points a NearestMemo asks the trees for: the nearest few and, from the last, a clearance.
+# On simulated KITTI 2 decides 73 % of the later searches, 3 90 %, 4 95 %, at about the same cost.
+MEMO_NEIGHBOURS = 4
 
 
 def voxel_down_sample(points: np.ndarray, voxel_size: float) -> np.ndarray:
@@ -183,16 +186,17 @@ class NearestMemo:
     """What one alignment's searches learnt about the nearest map points of its query points, so
     that the next search of the same points asks the trees only for those that may have changed.
 
-    At the last search of point i from ``at[i]``, its nearest alive map point within ``radius``
-    was ``row[i]`` (0: none), and every other alive map point lay at least ``clear[i]`` away.  By
-    the triangle inequality, once the point has moved by ``d``, any other map point lies at least
-    ``clear[i] - d`` away: while the remembered point is nearer than that, it is still the nearest.
-    Valid for one state of one map (``version``); start a new memo for each alignment."""
+    At the last search of point i from ``at[i]``, its ``MEMO_NEIGHBOURS - 1`` nearest alive map
+    points within ``radius`` were ``rows[i]`` (0: none), and every other alive map point lay at
+    least ``clear[i]`` away.  By the triangle inequality, once the point has moved by ``d``, any
+    other map point lies at least ``clear[i] - d`` away: while the nearest of the remembered
+    points is nearer than that, it is the nearest of all.  Valid for one state of one map
+    (``version``); start a new memo for each alignment."""
 
     version: int = -1
     radius: float = math.nan
     at: np.ndarray | None = None
-    row: np.ndarray | None = None
+    rows: np.ndarray | None = None
     clear: np.ndarray | None = None
 
     def fits(self, version: int, radius: float, count: int) -> bool:
@@ -505,35 +509,41 @@ class VoxelHashMap:
     def _nearest_remembered(self, query: np.ndarray, radius: float, memo: NearestMemo) -> np.ndarray:
         """(P,) storage row of each query point's nearest alive point within ``radius``, 0 for
         none: the answer of ``_nearest_alive(query, 1, radius)``, from ``memo`` where it decides it,
-        from the trees (two nearest, to learn the clearance) where it does not."""
+        from the trees (a few nearest, to learn the clearance) where it does not."""
         if not memo.fits(self._version, radius, len(query)):
             memo.version, memo.radius = self._version, radius
-            memo.at, memo.row, memo.clear = query.copy(), *self._two_nearest(query, radius)
-            return memo.row.copy()
+            memo.at, memo.rows, memo.clear = query.copy(), *self._nearest_with_clearance(query, radius)
+            return memo.rows[:, 0].copy() if memo.rows.shape[1] else np.zeros(len(query), dtype=np.int64)
         moved = np.sqrt(np.einsum("ij,ij->i", query - memo.at, query - memo.at))
-        offset = query - self._pts[memo.row]
-        dist = np.sqrt(np.einsum("ij,ij->i", offset, offset))
-        has = memo.row > 0
-        # decided where the remembered point is still the nearest, clearly inside or outside the radius
-        kept = has & (dist < memo.clear - moved - _MEMO_MARGIN) & (np.abs(dist - radius) > _MEMO_MARGIN)
-        nn = np.where(kept & (dist < radius), memo.row, 0)
-        todo = np.flatnonzero(~kept)  # (a point that had none within the radius may have one now)
+        offset = query[:, None, :] - self._pts[memo.rows]
+        dist = np.sqrt(np.einsum("pki,pki->pk", offset, offset))
+        dist[memo.rows == 0] = np.inf
+        ranked = np.sort(dist, axis=1)
+        best = ranked[:, 0] if ranked.shape[1] else np.full(len(query), np.inf)
+        second = ranked[:, 1] if ranked.shape[1] > 1 else np.full(len(query), np.inf)
+        # decided where the nearest remembered point is clearly the nearest of all, and clearly
+        # inside or outside the radius (a point that had none within it may have one now)
+        kept = (best < memo.clear - moved - _MEMO_MARGIN) & (second > best + _MEMO_MARGIN) & (np.abs(best - radius) > _MEMO_MARGIN)
+        nearest = memo.rows[np.arange(len(query)), np.argmin(dist, axis=1)] if ranked.shape[1] else np.zeros(len(query), dtype=np.int64)
+        nn = np.where(kept & (best < radius), nearest, 0)
+        todo = np.flatnonzero(~kept)
         if len(todo):
             memo.at[todo] = query[todo]
-            memo.row[todo], memo.clear[todo] = self._two_nearest(query[todo], radius)
-            nn[todo] = memo.row[todo]
+            memo.rows[todo], memo.clear[todo] = self._nearest_with_clearance(query[todo], radius)
+            nn[todo] = memo.rows[todo, 0] if memo.rows.shape[1] else 0
         return nn
 
-    def _two_nearest(self, points: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
-        """(row, clearance) of each point: its nearest alive point within ``radius`` (0: none) and
-        the distance of the second (``radius`` where there is none within it)."""
-        rows = self._nearest_alive(points, 2, radius)
+    def _nearest_with_clearance(self, points: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, clearance) of each point: its ``MEMO_NEIGHBOURS - 1`` nearest alive points
+        within ``radius`` (0: none) and the distance of the next (``radius`` where there is none
+        within it): no other alive point is nearer than that."""
+        rows = self._nearest_alive(points, MEMO_NEIGHBOURS, radius)
+        last = rows[:, -1]
         clear = np.full(len(points), radius)
-        if rows.shape[1] == 2:
-            second = rows[:, 1] > 0
-            offset = points[second] - self._pts[rows[second, 1]]
-            clear[second] = np.sqrt(np.einsum("ij,ij->i", offset, offset))
-        return rows[:, 0].copy(), clear
+        far = last > 0
+        offset = points[far] - self._pts[last[far]]
+        clear[far] = np.sqrt(np.einsum("ij,ij->i", offset, offset))
+        return rows[:, :-1].copy(), clear
 
     def correspondences(
         self, query: np.ndarray, max_distance: float, memo: NearestMemo | None = None

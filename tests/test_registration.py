@@ -458,3 +458,20 @@ def test_nearest_memo_gives_the_answer_of_a_fresh_search():
         vmap.update(scan, origin=origin + [4.0, 0.0, 0.0])
     for got, want in zip(with_memo.correspondences(query, 0.4, memo), fresh.correspondences(query, 0.4)):
         np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("points", [1, 2, 3, 4])
+def test_nearest_memo_on_a_map_of_a_few_points(points):
+    # fewer map points than the memo asks for: every one is remembered, and none is lost
+    line = np.c_[np.arange(points) * 0.3, np.zeros(points), np.zeros(points)]
+    with_memo, fresh = (VoxelHashMap(voxel_size=1.0, max_distance=50.0, max_points_per_voxel=20) for _ in range(2))
+    for vmap in (with_memo, fresh):
+        vmap.update(line, origin=np.zeros(3))
+        vmap.prepare()
+    query = np.array([[0.05, 0.1, 0.0], [0.4, -0.1, 0.0], [3.0, 0.0, 0.0]])
+    memo = NearestMemo()
+    for shift in (0.0, 0.01, 0.2, 0.0):
+        moved = query + [shift, 0.0, 0.0]
+        want = fresh._nearest_alive(moved, 1, 0.5)[:, 0]
+        np.testing.assert_array_equal(with_memo._nearest_remembered(moved, 0.5, memo), want)
+        assert want[0] > 0  # a neighbour to lose

@@ -513,33 +513,36 @@ class VoxelHashMap:
         if not memo.fits(self._version, radius, len(query)):
             memo.version, memo.radius = self._version, radius
             memo.at, memo.rows, memo.clear = query.copy(), *self._nearest_with_clearance(query, radius)
-            return memo.rows[:, 0].copy() if memo.rows.shape[1] else np.zeros(len(query), dtype=np.int64)
+            return memo.rows[:, 0].copy()
         moved = np.sqrt(np.einsum("ij,ij->i", query - memo.at, query - memo.at))
         offset = query[:, None, :] - self._pts[memo.rows]
         dist = np.sqrt(np.einsum("pki,pki->pk", offset, offset))
         dist[memo.rows == 0] = np.inf
         ranked = np.sort(dist, axis=1)
-        best = ranked[:, 0] if ranked.shape[1] else np.full(len(query), np.inf)
+        best = ranked[:, 0]
         second = ranked[:, 1] if ranked.shape[1] > 1 else np.full(len(query), np.inf)
         # decided where the nearest remembered point is clearly the nearest of all, and clearly
         # inside or outside the radius (a point that had none within it may have one now)
         kept = (best < memo.clear - moved - _MEMO_MARGIN) & (second > best + _MEMO_MARGIN) & (np.abs(best - radius) > _MEMO_MARGIN)
-        nearest = memo.rows[np.arange(len(query)), np.argmin(dist, axis=1)] if ranked.shape[1] else np.zeros(len(query), dtype=np.int64)
+        nearest = memo.rows[np.arange(len(query)), np.argmin(dist, axis=1)]
         nn = np.where(kept & (best < radius), nearest, 0)
         todo = np.flatnonzero(~kept)
         if len(todo):
             memo.at[todo] = query[todo]
             memo.rows[todo], memo.clear[todo] = self._nearest_with_clearance(query[todo], radius)
-            nn[todo] = memo.rows[todo, 0] if memo.rows.shape[1] else 0
+            nn[todo] = memo.rows[todo, 0]
         return nn
 
     def _nearest_with_clearance(self, points: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
         """(rows, clearance) of each point: its ``MEMO_NEIGHBOURS - 1`` nearest alive points
         within ``radius`` (0: none) and the distance of the next (``radius`` where there is none
-        within it): no other alive point is nearer than that."""
+        within it): no other alive point is nearer than that.  A map of fewer points gives all of
+        those within ``radius``, and ``radius``."""
         rows = self._nearest_alive(points, MEMO_NEIGHBOURS, radius)
-        last = rows[:, -1]
         clear = np.full(len(points), radius)
+        if rows.shape[1] < MEMO_NEIGHBOURS:
+            return rows, clear
+        last = rows[:, -1]
         far = last > 0
         offset = points[far] - self._pts[last[far]]
         clear[far] = np.sqrt(np.einsum("ij,ij->i", offset, offset))

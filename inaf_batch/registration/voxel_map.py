@@ -264,7 +264,8 @@ class VoxelHashMap:
         self._base_tree: cKDTree | None = None
         self._recent_tree: cKDTree | None = None
         self._trees_ready = False
-        self._version = self.__dict__.get("_version", 0) + 1  # what a NearestMemo was learnt on
+        # what a NearestMemo was learnt on; counts on across clear(), so no old memo fits again
+        self._version = self.__dict__.get("_version", 0) + 1
 
     def __len__(self) -> int:
         return self._n - self._removed
@@ -514,17 +515,18 @@ class VoxelHashMap:
             memo.version, memo.radius = self._version, radius
             memo.at, memo.rows, memo.clear = query.copy(), *self._nearest_with_clearance(query, radius)
             return memo.rows[:, 0].copy()
-        moved = np.sqrt(np.einsum("ij,ij->i", query - memo.at, query - memo.at))
+        step = query - memo.at
+        moved = np.sqrt(np.einsum("ij,ij->i", step, step))
         offset = query[:, None, :] - self._pts[memo.rows]
         dist = np.sqrt(np.einsum("pki,pki->pk", offset, offset))
         dist[memo.rows == 0] = np.inf
-        ranked = np.sort(dist, axis=1)
-        best = ranked[:, 0]
-        second = ranked[:, 1] if ranked.shape[1] > 1 else np.full(len(query), np.inf)
+        order = np.argsort(dist, axis=1, kind="stable")
+        best = np.take_along_axis(dist, order[:, :1], axis=1)[:, 0]
+        second = np.take_along_axis(dist, order[:, 1:2], axis=1)[:, 0] if dist.shape[1] > 1 else np.full(len(query), np.inf)
         # decided where the nearest remembered point is clearly the nearest of all, and clearly
         # inside or outside the radius (a point that had none within it may have one now)
         kept = (best < memo.clear - moved - _MEMO_MARGIN) & (second > best + _MEMO_MARGIN) & (np.abs(best - radius) > _MEMO_MARGIN)
-        nearest = memo.rows[np.arange(len(query)), np.argmin(dist, axis=1)]
+        nearest = np.take_along_axis(memo.rows, order[:, :1], axis=1)[:, 0]
         nn = np.where(kept & (best < radius), nearest, 0)
         todo = np.flatnonzero(~kept)
         if len(todo):

@@ -288,10 +288,26 @@ def test_voxel_first_indices_match_a_lexicographic_unique(kitti_scans, dtype, vo
     # scan order (most neighbours share a voxel, the case the run filter shortens), reversed and
     # shuffled; the reference floors in the input's precision, as the function documents
     scan = kitti_scans[0][:, :3].astype(dtype)
-    for pts in (scan, scan[::-1].copy(), np.random.default_rng(4).permutation(scan)):
+    # also 30 km from the origin (a stretch of a long drive in world coordinates: the cells are
+    # counted from their own lowest one) and spread over 10,000 km (the lexicographic fallback)
+    far = scan + dtype(30_000.0)
+    spread = scan * dtype(1e5)
+    for pts in (scan, scan[::-1].copy(), np.random.default_rng(4).permutation(scan), far, spread):
         cells = np.floor(pts * pts.dtype.type(1.0 / voxel)).astype(np.int64)
         _, first = np.unique(cells, axis=0, return_index=True)
         np.testing.assert_array_equal(voxel_first_indices(pts, voxel), np.sort(first))
+
+
+@pytest.mark.parametrize("offset", [0.0, 1e6])
+def test_voxel_first_indices_tell_every_cell_of_a_full_block_apart(offset):
+    # every cell of an 8 x 9 x 7 block occupied twice: a key span one short would merge a cell
+    # at the upper edge of y with the next x's first. At 1e6 m the cells are counted from the
+    # block's own corner (a count from minus the largest magnitude would not fit the key).
+    grid = np.stack(np.meshgrid(np.arange(-4, 4), np.arange(-4, 5), np.arange(-4, 3), indexing="ij"), -1).reshape(-1, 3)
+    pts = np.random.default_rng(7).permutation(np.concatenate([grid + 0.25, grid + 0.75])) + offset
+    _, first = np.unique(np.floor(pts).astype(np.int64), axis=0, return_index=True)
+    assert len(first) == len(grid)
+    np.testing.assert_array_equal(voxel_first_indices(pts, 1.0), np.sort(first))
 
 
 def test_voxel_map_caps_spacing_and_crops():

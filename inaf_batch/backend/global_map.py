@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from inaf_batch.registration.voxel_map import voxel_first_indices
+
 _OFFSET = 1 << 20  # voxel indices shifted to be non-negative, 21 bits an axis
 
 
@@ -23,7 +25,7 @@ class VoxelMap:
         self.merge_every = merge_every
         self._keys = np.zeros(0, dtype=np.int64)  # sorted, the merged voxels
         self._chunks: list[np.ndarray] = []
-        self._pending: list[tuple[np.ndarray, np.ndarray]] = []
+        self._pending: list[np.ndarray] = []  # world x, y, z, intensity of the scans not merged yet
 
     def _keys_of(self, xyz: np.ndarray) -> np.ndarray:
         index = np.floor(xyz * (1.0 / self.voxel)).astype(np.int64) + _OFFSET
@@ -33,17 +35,20 @@ class VoxelMap:
         """Insert (N, 4) sensor-frame points (x, y, z, intensity) at ``pose``."""
         # float32 keeps 0.1 mm at 1 km from the start, far below any voxel
         world = points[:, :3] @ pose[:3, :3].T.astype(np.float32) + pose[:3, 3].astype(np.float32)
-        self._pending.append((self._keys_of(world), np.column_stack([world, points[:, 3]])))
+        self._pending.append(np.column_stack([world, points[:, 3]]))
         if len(self._pending) >= self.merge_every:
             self._merge()
 
     def _merge(self) -> None:
         if not self._pending:
             return
-        keys = np.concatenate([k for k, _ in self._pending])
-        rows = np.concatenate([p for _, p in self._pending])
+        rows = np.concatenate(self._pending)
         self._pending = []
-        keys, first = np.unique(keys, return_index=True)  # the earliest scan's point per voxel
+        # the earliest scan's point per voxel (the same cells as _keys_of), then their keys in order
+        first = voxel_first_indices(rows[:, :3], self.voxel)
+        keys = self._keys_of(rows[first, :3])
+        by_key = np.argsort(keys)  # the keys are distinct
+        keys, first = keys[by_key], first[by_key]
         # voxels the map already holds keep their point; binary search, not np.isin / union1d,
         # which hash or re-sort the whole map at every merge
         at = np.searchsorted(self._keys, keys)

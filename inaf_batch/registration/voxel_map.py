@@ -99,29 +99,41 @@ def voxel_first_indices(points: np.ndarray, voxel_size: float) -> np.ndarray:
     n = len(pts)
     if n == 0:
         return np.empty(0, dtype=np.int64)
-    inv = 1.0 / float(voxel_size)
-    # cells lie in [-half, half), with a margin for float32 rounding of p * inv
-    half = math.floor(float(np.abs(pts).max()) * inv) + 2
-    span = 2 * half
+    cells = pts * pts.dtype.type(1.0 / float(voxel_size))
+    np.floor(cells, out=cells)  # in place: a fresh multi-MB temporary costs more than the floor
     idx_bits = max(1, (n - 1).bit_length())
-    if span**3 >= 2 ** min(53, 63 - idx_bits):
-        # absurdly spread input for this voxel size: lexicographic unique
-        cells = np.floor(pts.astype(np.float64) * inv).astype(np.int64)
+    key = _cell_keys(cells, 2 ** min(53, 63 - idx_bits))
+    if key is None:  # absurdly spread for this voxel size: lexicographic unique of the same cells
         _, keep = np.unique(cells, axis=0, return_index=True)
         return np.sort(keep)
-    cells = pts * pts.dtype.type(inv)
-    np.floor(cells, out=cells)  # in place: a fresh multi-MB temporary costs more than the floor
-    cells += pts.dtype.type(half)
-    key = cells[:, 0].astype(np.float64)
-    key *= span
-    key += cells[:, 1]
-    key *= span
-    key += cells[:, 2]
-    key = key.astype(np.int64)
     candidates = np.flatnonzero(_starts_of_runs(key))
     packed = np.sort((key[candidates] << idx_bits) | candidates)
     first = _starts_of_runs(packed >> idx_bits)
     return np.sort(packed[first] & ((1 << idx_bits) - 1))
+
+
+def _cell_keys(cells: np.ndarray, limit: int) -> np.ndarray | None:
+    """One int64 key below ``limit`` per (N,3) whole-numbered cell (shifted in place where a key
+    is returned), equal keys for equal cells; None where the cells spread too far for that.  The
+    cells are counted from minus their largest magnitude (one fast pass), or, for points far
+    from the origin (a stretch of a long drive in world coordinates), from their own lowest cell
+    on each axis."""
+    half = int(np.abs(cells).max())
+    if (2 * half + 1) ** 3 < limit:
+        cells += cells.dtype.type(half)
+        span = (2 * half + 1,) * 3
+    else:
+        low, high = cells.min(axis=0), cells.max(axis=0)
+        span = tuple(int(h) - int(lo) + 1 for lo, h in zip(low, high))
+        if span[0] * span[1] * span[2] >= limit:
+            return None
+        cells -= low  # whole numbers close together, so exact
+    key = cells[:, 0].astype(np.float64)
+    key *= span[1]
+    key += cells[:, 1]
+    key *= span[2]
+    key += cells[:, 2]
+    return key.astype(np.int64)
 
 
 def _starts_of_runs(values: np.ndarray) -> np.ndarray:

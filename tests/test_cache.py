@@ -88,6 +88,7 @@ def test_a_damaged_entry_is_detected_and_removed(tmp_path, damage):
     store = CacheStore(tmp_path)
     entry = _write(store)
     table = entry.path / "table.parquet"
+    time.sleep(0.01)  # the damage gets an mtime of its own, as a later writer's would
     if damage == "flip_byte":
         data = bytearray(table.read_bytes())
         data[len(data) // 2] ^= 0xFF
@@ -101,7 +102,7 @@ def test_a_damaged_entry_is_detected_and_removed(tmp_path, damage):
     assert not entry.path.exists()
 
 
-def test_a_verified_entry_is_not_hashed_again_until_a_file_changes(tmp_path, monkeypatch):
+def test_an_entry_is_not_hashed_again_until_a_file_changes(tmp_path, monkeypatch):
     import inaf_batch.engine.cache as cache
 
     store = CacheStore(tmp_path)
@@ -109,7 +110,9 @@ def test_a_verified_entry_is_not_hashed_again_until_a_file_changes(tmp_path, mon
     hashed: list[str] = []
     real = cache.file_sha256
     monkeypatch.setattr(cache, "file_sha256", lambda path: hashed.append(path.name) or real(path))
-    assert store.lookup("metrics", "k1") is not None and hashed  # first use: every file hashed
+    assert store.lookup("metrics", "k1") is not None and not hashed  # hashed when committed: trusted
+    (entry.path / cache.VERIFIED).unlink()
+    assert store.lookup("metrics", "k1") is not None and hashed  # no record of a match: every file hashed
     hashed.clear()
     assert store.lookup("metrics", "k1") is not None and not hashed  # unchanged since: trusted
     table = entry.path / "table.parquet"

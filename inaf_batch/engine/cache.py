@@ -334,6 +334,9 @@ class EntryWriter:
                 os.fsync(handle.fileno())
         _fsync_dir(self.tmp)
         pinned = _Pinned.open(self.tmp)  # held across the rename: this run reads what it wrote, whoever replaces it
+        # the checksums were just taken from these very files: the next run's lookup need not read
+        # a multi-GB scans table whole again to learn that (a later change still makes it hash)
+        _remember_verified(pinned)
         final = self.store.entry_path(self.stage, self.key)
         _swap_in(self.tmp, final)
         _fsync_dir(final.parent)

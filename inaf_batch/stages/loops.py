@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import os
 import tempfile
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow as pa
@@ -19,6 +21,9 @@ from inaf_batch.io.prefetch import prefetch
 from inaf_batch.engine.schemas import load_schema
 from inaf_batch.stages.deskewed_scans import iter_deskewed_points
 from inaf_batch.engine.tables import fixed_column, poses_column
+
+if TYPE_CHECKING:
+    from inaf_batch.backend.verify import Verification
 
 
 @dataclass(frozen=True)
@@ -83,38 +88,58 @@ def compute(ctx: StageContext) -> None:
 
 
 def _candidates(ctx: StageContext, database, check, odometry: np.ndarray, travelled: np.ndarray, kept: SpilledScans) -> list[dict]:
-    from inaf_batch.backend.verify import verify_from_seeds
     from inaf_batch.registration.voxel_map import voxel_down_sample
 
     c: LoopsConfig = ctx.config
     gate = DriftGate(c.max_disagreement, c.drift_share, c.max_separation)
     scans = ctx.inputs["ingest"]
     rows: list[dict] = []
-    for index, (_, _, points, _) in enumerate(ctx.progress(prefetch(iter_deskewed_points(scans, odometry), depth=2), scans.rows, "loops")):
-        kept.append(voxel_down_sample(np.asarray(points[:, :3], dtype=np.float64), 0.5 * c.kept_voxel))
-        candidate = database.add(index, points)
-        if candidate is None:
-            continue
-        row = {"query": index, "match": int(candidate.match), "distance": float(candidate.distance), "yaw": float(candidate.yaw),
-               "fitness": None, "rmse": None, "verified": False, "reason": f"distance over {c.verify_below}", "relative": None}
-        guess = np.linalg.inv(odometry[candidate.match]) @ odometry[index]
-        between = travelled[index] - travelled[candidate.match]
-        allowed = gate.allowed(between)
-        apart = float(np.linalg.norm(guess[:3, 3]))
-        if candidate.distance < c.verify_below and gate.too_far_to_verify(apart, between):
-            # a place look-alike the odometry cannot have drifted onto: not worth an ICP (on simulated
-            # KITTI 06 this skips 556 of 637 verifications and loses no loop)
-            row["reason"] = f"odometry puts them {apart:.0f} m apart (allowed {allowed + c.max_separation:.0f} m)"
-        elif candidate.distance < c.verify_below:
-            # Scan Context gives the match sensor's yaw relative to the query: the query sits at -yaw in the
-            # match's frame; where it sits, the odometry says, give or take its drift (what the loop corrects)
-            result = verify_from_seeds(kept[index], kept[candidate.match], -candidate.yaw, guess[:3, 3], check)
-            off = float(np.linalg.norm(result.relative[:3, 3] - guess[:3, 3]))
-            reason = result.reason or (f"{off:.1f} m from the odometry's guess (allowed {allowed:.1f} m)" if off > allowed else "")
-            row.update(fitness=result.fitness, rmse=result.rmse, verified=not reason, reason=reason,
-                       relative=result.relative.reshape(-1))
-        rows.append(row)
+    # Each verification (an ICP from up to two seeds) runs on a thread of its own while the next
+    # scans are described: on a drive with many revisits they would otherwise follow one another
+    # on one core (simulated KITTI 00: two thirds of the stage). The same calls on the same
+    # scans, so the same verdicts; a queued one holds two indices, not scans.
+    verifier = ThreadPoolExecutor(max_workers=1, thread_name_prefix="loop-verify")
+    verifying: list[tuple[dict, Future, np.ndarray, float]] = []
+    try:
+        for index, (_, _, points, _) in enumerate(ctx.progress(prefetch(iter_deskewed_points(scans, odometry), depth=2), scans.rows, "loops")):
+            kept.append(voxel_down_sample(np.asarray(points[:, :3], dtype=np.float64), 0.5 * c.kept_voxel))
+            candidate = database.add(index, points)
+            if candidate is None:
+                continue
+            row = {"query": index, "match": int(candidate.match), "distance": float(candidate.distance), "yaw": float(candidate.yaw),
+                   "fitness": None, "rmse": None, "verified": False, "reason": f"distance over {c.verify_below}", "relative": None}
+            guess = np.linalg.inv(odometry[candidate.match]) @ odometry[index]
+            between = travelled[index] - travelled[candidate.match]
+            apart = float(np.linalg.norm(guess[:3, 3]))
+            if candidate.distance < c.verify_below and gate.too_far_to_verify(apart, between):
+                # a place look-alike the odometry cannot have drifted onto: not worth an ICP (on simulated
+                # KITTI 06 this skips 556 of 637 verifications and loses no loop)
+                row["reason"] = f"odometry puts them {apart:.0f} m apart (allowed {gate.allowed(between) + c.max_separation:.0f} m)"
+            elif candidate.distance < c.verify_below:
+                # Scan Context gives the match sensor's yaw relative to the query: the query sits at -yaw in the
+                # match's frame; where it sits, the odometry says, give or take its drift (what the loop corrects)
+                job = verifier.submit(_verify, kept, index, row["match"], -candidate.yaw, guess[:3, 3], check)
+                verifying.append((row, job, guess[:3, 3], gate.allowed(between)))
+            rows.append(row)
+        for row, job, at, allowed in verifying:
+            _record(row, job.result(), at, allowed)
+    finally:
+        verifier.shutdown(wait=True, cancel_futures=True)  # a stopped run waits for one ICP at most
     return rows
+
+
+def _verify(kept: SpilledScans, query: int, match: int, yaw: float, at: np.ndarray, check) -> Verification:
+    from inaf_batch.backend.verify import verify_from_seeds
+
+    return verify_from_seeds(kept[query], kept[match], yaw, at, check)
+
+
+def _record(row: dict, result: Verification, at: np.ndarray, allowed: float) -> None:
+    """The verification's verdict in the candidate's row: refused as well when it lands further
+    from the odometry's guess ``at`` than ``allowed``."""
+    off = float(np.linalg.norm(result.relative[:3, 3] - at))
+    reason = result.reason or (f"{off:.1f} m from the odometry's guess (allowed {allowed:.1f} m)" if off > allowed else "")
+    row.update(fitness=result.fitness, rmse=result.rmse, verified=not reason, reason=reason, relative=result.relative.reshape(-1))
 
 
 def _table(rows: list[dict]) -> pa.Table:

@@ -94,10 +94,10 @@ def _candidates(ctx: StageContext, database, check, odometry: np.ndarray, travel
     gate = DriftGate(c.max_disagreement, c.drift_share, c.max_separation)
     scans = ctx.inputs["ingest"]
     rows: list[dict] = []
-    # Each verification (an ICP from up to two seeds) runs on a thread of its own while the next
-    # scans are described: on a drive with many revisits they would otherwise follow one another
-    # on one core (simulated KITTI 00: two thirds of the stage). The same calls on the same
-    # scans, so the same verdicts; a queued one holds two indices, not scans.
+    # The verifications (an ICP from up to two seeds each) run in turn on one worker thread while
+    # the next scans are described: on a drive with many revisits they would otherwise hold up the
+    # scan loop (simulated KITTI 00: two thirds of the stage). The same calls on the same scans,
+    # so the same verdicts; a queued one holds two indices, not scans.
     verifier = ThreadPoolExecutor(max_workers=1, thread_name_prefix="loop-verify")
     verifying: list[tuple[dict, Future, np.ndarray, float]] = []
     try:
